@@ -1,0 +1,5 @@
+import sys
+
+from nmpc_testbed.cli import main
+
+sys.exit(main())

@@ -1,0 +1,99 @@
+"""The command line: parse, call one library function, print, return an exit code.
+
+Every command lives in a module next to this one (``lab``, ``experiments``, ``robot``)
+and registers itself on ``app``. This module holds the one error boundary: a
+``TestbedError`` becomes one line on stderr and its exit code; ``--debug`` re-raises.
+Heavy imports stay inside command bodies so ``--help`` is fast.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from enum import IntEnum
+from typing import Any
+
+import click
+import typer
+
+from nmpc_testbed import __version__
+from nmpc_testbed.errors import TestbedError
+
+
+class Exit(IntEnum):
+    OK = 0
+    ERROR = 1
+    USAGE = 2
+    NEEDS_ROOT = 3
+    NO_NETEM = 4
+    INTERRUPTED = 130
+
+
+app = typer.Typer(
+    name="nmpc-testbed",
+    help="Networked MPC testbed: impair a Linux bridge per direction and close a UR5e "
+    "control loop across it (lab), or run the same code with modelled channels (sim).",
+    pretty_exceptions_show_locals=False,
+    add_completion=False,
+    no_args_is_help=True,
+    rich_markup_mode="rich",
+    context_settings={"help_option_names": ["-h", "--help"]},
+)
+
+_state: dict[str, bool] = {"debug": False}
+
+
+def _version(value: bool) -> None:
+    if value:
+        typer.echo(f"nmpc-testbed {__version__}")
+        raise typer.Exit()
+
+
+@app.callback()
+def _root(
+    debug: bool = typer.Option(False, "--debug", help="Show the full traceback of an error."),
+    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True,
+                                 help="Print the version and exit."),
+) -> None:
+    _state["debug"] = debug
+
+
+def print_json(data: Any) -> None:
+    """Machine-readable output of a reporting command (``--json``)."""
+    sys.stdout.write(json.dumps(data, indent=2, sort_keys=False, default=str) + "\n")
+
+
+def fail(message: str, code: Exit = Exit.ERROR) -> typer.Exit:
+    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
+    return typer.Exit(int(code))
+
+
+def _register() -> None:
+    from nmpc_testbed.cli import experiments, lab, robot
+
+    for module in (experiments, lab, robot):
+        module.register(app)
+
+
+_register()
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``nmpc-testbed`` console script."""
+    _state["debug"] = False
+    try:
+        rv = app(args=argv, standalone_mode=False, prog_name="nmpc-testbed")
+    except TestbedError as e:
+        if _state["debug"]:
+            raise
+        typer.secho(f"error: {e}", fg=typer.colors.RED, err=True)
+        return int(e.exit_code)
+    except (KeyboardInterrupt, click.exceptions.Abort):
+        typer.secho("interrupted", fg=typer.colors.YELLOW, err=True)
+        return int(Exit.INTERRUPTED)
+    except click.exceptions.Exit as e:
+        return int(e.exit_code)
+    except click.ClickException as e:
+        e.show()
+        return int(e.exit_code)
+    return int(rv or 0)

@@ -1,0 +1,49 @@
+"""What every controller offers: one step from a state and a reference to an input.
+
+The node (lab) and the simulator (sim) call ``step`` without knowing which controller
+they hold. Whatever a controller carries from one step to the next (a warm start, an
+integrator) goes out in ``ControlStep.memory`` and comes back in as ``memory``: nothing
+hidden in ``self``, so one controller object can serve any number of loops.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+
+@dataclass(frozen=True, slots=True)
+class ControlStep:
+    """The result of one controller step.
+
+    u0:          (6,) acceleration to apply now [rad/s^2], always within the limits.
+    u_sequence:  (N, 6) the whole planned input sequence, u_sequence[0] == u0
+                 (for PID: u0 repeated, it plans nothing).
+    status:      "optimal", or the fallback used: "fallback-shifted", "fallback-gain".
+    solve_time_s: wall time spent in the solver.
+    memory:      to pass to the next step (warm start, integrator state).
+    detail:      solver-specific facts worth logging (iterations, solver status text).
+    """
+
+    u0: np.ndarray
+    u_sequence: np.ndarray
+    status: str
+    solve_time_s: float
+    memory: Any = None
+    detail: str = ""
+
+
+class Controller(Protocol):
+    """A controller on the paper's plant. ``reference`` has shape (N + 1, 6, 2):
+    (angle, velocity) targets at t, t + dt, ..., t + N dt; MPC uses rows 1..N, PID row 0.
+    """
+
+    name: str
+    horizon: int
+    dt_s: float
+
+    def step(self, t_s: float, x0: np.ndarray, reference: np.ndarray, memory: Any) -> ControlStep:
+        """x0 has shape (6, 2): per joint (angle, velocity). Never raises on a bad solve."""
+        ...
