@@ -1,6 +1,7 @@
 """The command line: parse, call one library function, print, return an exit code.
 
-Every command lives in a module next to this one (``lab``, ``experiments``, ``robot``)
+Every command lives in a module next to this one (``lab``, ``experiments``, ``robot``,
+``nodes``)
 and registers itself on ``app``. This module holds the one error boundary: a
 ``TestbedError`` becomes one line on stderr and its exit code; ``--debug`` re-raises.
 Heavy imports stay inside command bodies so ``--help`` is fast.
@@ -69,9 +70,9 @@ def fail(message: str, code: Exit = Exit.ERROR) -> typer.Exit:
 
 
 def _register() -> None:
-    from nmpc_testbed.cli import experiments, lab, robot
+    from nmpc_testbed.cli import experiments, lab, nodes, robot
 
-    for module in (experiments, lab, robot):
+    for module in (experiments, lab, robot, nodes):
         module.register(app)
 
 
