@@ -9,25 +9,12 @@ Heavy imports stay inside command bodies so ``--help`` is fast.
 
 from __future__ import annotations
 
-import json
-import sys
-from enum import IntEnum
-from typing import Any
-
 import click
 import typer
 
 from nmpc_testbed import __version__
+from nmpc_testbed.cli.common import Exit, fail, print_json  # noqa: F401  (the commands' toolbox)
 from nmpc_testbed.errors import TestbedError
-
-
-class Exit(IntEnum):
-    OK = 0
-    ERROR = 1
-    USAGE = 2
-    NEEDS_ROOT = 3
-    NO_NETEM = 4
-    INTERRUPTED = 130
 
 
 app = typer.Typer(
@@ -57,16 +44,6 @@ def _root(
                                  help="Print the version and exit."),
 ) -> None:
     _state["debug"] = debug
-
-
-def print_json(data: Any) -> None:
-    """Machine-readable output of a reporting command (``--json``)."""
-    sys.stdout.write(json.dumps(data, indent=2, sort_keys=False, default=str) + "\n")
-
-
-def fail(message: str, code: Exit = Exit.ERROR) -> typer.Exit:
-    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
-    return typer.Exit(int(code))
 
 
 def _register() -> None:

@@ -1,0 +1,31 @@
+"""What every command module shares: exit codes, JSON output, one-line errors."""
+
+from __future__ import annotations
+
+import json
+import sys
+from enum import IntEnum
+from typing import Any
+
+import typer
+
+
+class Exit(IntEnum):
+    OK = 0
+    ERROR = 1
+    USAGE = 2
+    NEEDS_ROOT = 3
+    NO_NETEM = 4
+    INTERRUPTED = 130
+
+
+def print_json(data: Any) -> None:
+    """Machine-readable output of a reporting command (``--json``)."""
+    sys.stdout.write(json.dumps(data, indent=2, sort_keys=False, default=str) + "\n")
+
+
+def fail(message: str, code: Exit = Exit.ERROR) -> typer.Exit:
+    typer.secho(f"error: {message}", fg=typer.colors.RED, err=True)
+    return typer.Exit(int(code))
+
+

@@ -1,0 +1,141 @@
+"""The paper's experiments (Sec. III) as lists of cases, for sim and lab alike.
+
+An experiment is a motion, a base profile, and the grid of settings the paper varied.
+Each point of the grid is a ``Case``: everything one run needs, named so its run folder
+says what it is. ``--profile`` replaces the base profile; the grid is set on top of it
+with the profile's own dotted keys (``forward.delay_ms``), exactly as ``sweep --set``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, replace
+from typing import Any
+
+from nmpc_testbed.errors import ProfileError
+from nmpc_testbed.nodes.settings import LoopSettings, default_compensation
+from nmpc_testbed.profiles import Profile, apply_overrides, parse_profile
+
+DURATION_S = {"sine": 30.0, "multistep": 31.0}
+
+
+@dataclass(frozen=True)
+class Case:
+    name: str
+    experiment: str
+    motion: str
+    profile: Profile
+    settings: LoopSettings
+    duration_s: float
+    seed: int
+    labels: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Experiment:
+    name: str
+    figure: str
+    title: str
+    motion: str
+    x_label: str | None  # the swept quantity, for the summary figure
+    metric: str  # "ise_rad2" or "rss_rad2": what the paper plots
+    grid: tuple[dict[str, Any], ...]  # each point: profile overrides + labels
+    x_key: str | None = None  # label plotted along x
+    series: tuple[str, ...] = ("controller",)  # labels that tell the lines apart
+    controllers: tuple[str, ...] = ("mpc", "pid")
+    repeats: int = 1  # seeds per point (loss is random; delays alone are not)
+    sim_only: bool = False
+    lab_only: bool = False
+
+
+def _delays(forward_ms: float, backward_ms: float, **labels: Any) -> dict[str, Any]:
+    return {"set": {"forward.delay_ms": forward_ms, "backward.delay_ms": backward_ms},
+            "labels": {"forward_delay_ms": forward_ms, "backward_delay_ms": backward_ms, **labels}}
+
+
+def _loss(direction: str, pct: float, delay_ms: float = 0.0) -> dict[str, Any]:
+    other = "backward" if direction == "forward" else "forward"
+    return {"set": {f"{direction}.loss_pct": pct, f"{other}.loss_pct": 0.0,
+                    "forward.delay_ms": delay_ms, "backward.delay_ms": delay_ms},
+            "labels": {"loss_direction": direction, "loss_pct": pct}}
+
+
+_STEPS_MS = (0, 50, 100, 150, 200, 250, 300)
+_LOSS_PCT = (0, 2, 5, 10, 15, 20)
+
+EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
+    Experiment("horizon", "Fig. 4", "ISE over the prediction horizon, 100 ms + 100 ms delay",
+               "multistep", "horizon N", "ise_rad2",
+               tuple({**_delays(100, 100), "horizon": n, "labels": {"horizon": n}}
+                     for n in range(5, 55, 5)),
+               x_key="horizon", controllers=("mpc",)),
+    Experiment("multistep", "Fig. 5", "Multi-step response, 100 ms + 100 ms delay",
+               "multistep", None, "ise_rad2", (_delays(100, 100),)),
+    Experiment("sine", "Fig. 6", "Sine wave motion, 100 ms + 100 ms delay",
+               "sine", None, "rss_rad2", (_delays(100, 100),)),
+    Experiment("delay", "Fig. 7", "MPC vs PID: forward-only and backward-only delay",
+               "sine", "one-way delay [ms]", "rss_rad2",
+               tuple(_delays(d, 0, channel="forward", delay_ms=d) for d in _STEPS_MS)
+               + tuple(_delays(0, d, channel="backward", delay_ms=d) for d in _STEPS_MS),
+               x_key="delay_ms", series=("controller", "channel")),
+    Experiment("split", "Fig. 8", "A constant 300 ms RTT split between forward and backward",
+               "sine", "forward share of the 300 ms RTT [ms]", "rss_rad2",
+               tuple(_delays(f, 300 - f) for f in _STEPS_MS), x_key="forward_delay_ms"),
+    Experiment("loss", "Fig. 9", "Packet loss in the forward vs the backward channel",
+               "sine", "loss rate [%]", "rss_rad2",
+               tuple(_loss(d, p) for d in ("forward", "backward") for p in _LOSS_PCT),
+               x_key="loss_pct", series=("controller", "loss_direction"), repeats=3),
+    Experiment("delay-loss", "Fig. 10", "100 ms + 100 ms delay, with and without 5 % loss",
+               "sine", None, "rss_rad2",
+               ({**_delays(100, 100, loss_pct=0)},
+                {"set": {"forward.delay_ms": 100, "backward.delay_ms": 100,
+                         "forward.loss_pct": 5, "backward.loss_pct": 5},
+                 "labels": {"forward_delay_ms": 100, "backward_delay_ms": 100, "loss_pct": 5}}),
+               repeats=3),
+    Experiment("compensation", "beyond the paper",
+               "MPC compensation: none vs the paper's buffers vs control sequences",
+               "sine", "forward delay [ms]", "rss_rad2",
+               tuple({**_delays(d, 100), "compensation": c,
+                      "labels": {"forward_delay_ms": d, "backward_delay_ms": 100,
+                                 "compensation": c}}
+                     for c in ("none", "paper", "sequence") for d in _STEPS_MS),
+               x_key="forward_delay_ms", series=("compensation",), controllers=("mpc",)),
+)}
+
+EMPTY_PROFILE = parse_profile({"description": "no impairment"}, "<built-in>", "none")
+
+
+def experiment(name: str) -> Experiment:
+    try:
+        return EXPERIMENTS[name]
+    except KeyError:
+        raise ProfileError("experiment", "", f"{name!r} is not an experiment (known: "
+                           f"{', '.join(EXPERIMENTS)})") from None
+
+
+def cases(exp: Experiment, *, base_profile: Profile | None = None,
+          controllers: tuple[str, ...] | None = None, base: LoopSettings | None = None,
+          compensation: str | None = None, horizon: int | None = None,
+          seed: int = 0, repeats: int | None = None, duration_s: float | None = None) -> list[Case]:
+    """Every run of an experiment. Explicit arguments narrow or override the grid."""
+    profile0 = base_profile or EMPTY_PROFILE
+    base = base or LoopSettings()
+    out: list[Case] = []
+    for ctl in controllers or exp.controllers:
+        for point in exp.grid:
+            profile = apply_overrides(profile0, point.get("set", {}))
+            comp = point.get("compensation") or compensation or default_compensation(ctl)
+            n = point.get("horizon") or horizon or base.horizon
+            settings = replace(base, controller=ctl, compensation=comp, horizon=n)
+            labels = {"controller": ctl, "compensation": comp, "horizon": n, **point.get("labels", {})}
+            for r in range(repeats or exp.repeats):
+                name = "-".join([ctl] + [f"{k}={v}" for k, v in point.get("labels", {}).items()
+                                         if k not in ("controller",)] + ([f"seed={seed + r}"] if (repeats or exp.repeats) > 1 else []))
+                out.append(Case(name=_safe(name), experiment=exp.name, motion=exp.motion,
+                                profile=profile, settings=settings,
+                                duration_s=duration_s or DURATION_S[exp.motion],
+                                seed=seed + r, labels={**labels, "seed": seed + r}))
+    return out
+
+
+def _safe(name: str) -> str:
+    return name.replace("/", "_").replace(" ", "")

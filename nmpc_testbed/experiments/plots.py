@@ -1,0 +1,148 @@
+"""Figures, drawn from run folders and summaries only (never from live objects).
+
+``plot_run(run_dir)`` draws one run's response; ``plot_experiment(exp_dir)`` draws an
+experiment's figure from its ``summary.json`` (and, for the time-response figures, from
+the traces of its runs). Every figure says which paper figure it reproduces and under
+which settings, with units on every axis.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from nmpc_testbed.experiments.runfolder import read_csv, read_meta
+
+
+def _mpl():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _profile_text(meta: dict[str, Any]) -> str:
+    table = meta.get("profile", {}).get("table", {})
+    parts = []
+    for d in ("forward", "backward"):
+        t = table.get(d, {})
+        bits = [f"{t['delay_ms']:g} ms" if t.get("delay_ms") else "0 ms"]
+        if t.get("jitter_ms"):
+            bits.append(f"±{t['jitter_ms']:g} ms")
+        if t.get("loss_pct"):
+            bits.append(f"{t['loss_pct']:g} % loss")
+        elif "loss" in t:
+            bits.append(f"{t['loss'].get('model')} loss")
+        parts.append(f"{d} " + " ".join(bits))
+    return ", ".join(parts)
+
+
+def _settings_text(meta: dict[str, Any]) -> str:
+    s = meta.get("settings", {})
+    text = f"{s.get('controller', '?').upper()}"
+    if s.get("controller") == "mpc":
+        text += f" N={s.get('horizon')} {s.get('solver')}"
+    text += f", comp. {s.get('compensation')}, dt={s.get('dt_s', 0) * 1e3:g} ms"
+    return text
+
+
+FIGURE_OF = {"horizon": "Fig. 4", "multistep": "Fig. 5", "sine": "Fig. 6", "delay": "Fig. 7",
+             "split": "Fig. 8", "loss": "Fig. 9", "delay-loss": "Fig. 10", "traffic": "Fig. 7c"}
+
+
+def plot_run(run_dir: Path, out: Path | None = None) -> Path:
+    """Response of one run: the moving joint against its reference, and the input."""
+    plt = _mpl()
+    run_dir = Path(run_dir)
+    meta = read_meta(run_dir)
+    cols = read_csv(run_dir / "trace.csv")
+    joint = 0
+    fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(9, 5.5), sharex=True,
+                                   gridspec_kw={"height_ratios": [3, 1.3]})
+    t = cols["t_s"]
+    ax1.plot(t, cols[f"q_ref_rad_{joint}"], "k--", lw=1.2, label="reference")
+    ax1.plot(t, cols[f"q_rad_{joint}"], lw=1.4, label=f"joint {joint} ({meta.get('mode')})")
+    if "stopped" in cols and cols["stopped"].any():
+        ax1.fill_between(t, *ax1.get_ylim(), where=cols["stopped"] > 0, color="red", alpha=0.1,
+                         label="watchdog stop")
+    ax1.set_ylabel("joint angle [rad]")
+    ax1.legend(loc="upper right", fontsize=8)
+    ax1.grid(alpha=0.3)
+    ax2.plot(t, cols[f"u_rad_s2_{joint}"], lw=0.8, color="tab:green")
+    ax2.set_ylabel("acceleration [rad/s²]")
+    ax2.set_xlabel("time [s]")
+    ax2.grid(alpha=0.3)
+    fig_no = FIGURE_OF.get(meta.get("experiment", ""), "")
+    fig.suptitle(f"{fig_no} {meta.get('experiment', '')}: {_settings_text(meta)}\n"
+                 f"{_profile_text(meta)}", fontsize=10)
+    fig.tight_layout()
+    out = out or run_dir / "response.png"
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out
+
+
+def _series_name(row: dict[str, Any], keys: tuple[str, ...]) -> str:
+    return " ".join(str(row.get(k)).upper() if k == "controller" else f"{row.get(k)}"
+                    for k in keys)
+
+
+def plot_experiment(exp_dir: Path, out: Path | None = None) -> Path:
+    """The experiment's figure from its summary (and its runs' traces where needed)."""
+    plt = _mpl()
+    exp_dir = Path(exp_dir)
+    summary = json.loads((exp_dir / "summary.json").read_text())
+    info = summary["experiment"]
+    rows = summary["rows"]
+    metric = info["metric"]
+    unit = "rad²"
+    fig, ax = plt.subplots(figsize=(8, 5))
+    title = f"{info['figure']} — {info['title']}\n{summary.get('settings_text', '')}"
+    if info.get("x_key"):
+        groups: dict[str, list[dict[str, Any]]] = {}
+        for r in rows:
+            groups.setdefault(_series_name(r, tuple(info["series"])), []).append(r)
+        for name, rs in groups.items():
+            xs = sorted({r[info["x_key"]] for r in rs})
+            mean, lo, hi = [], [], []
+            for x in xs:
+                vals = np.array([r[metric] for r in rs if r[info["x_key"]] == x], dtype=float)
+                mean.append(vals.mean())
+                lo.append(vals.mean() - vals.min())
+                hi.append(vals.max() - vals.mean())
+            if any(v > 0 for v in lo + hi):
+                ax.errorbar(xs, mean, yerr=[lo, hi], marker="o", capsize=3, label=name)
+            else:
+                ax.plot(xs, mean, marker="o", label=name)
+        ax.set_xlabel(info["x_label"])
+        ax.set_ylabel(f"{'ISE' if metric == 'ise_rad2' else 'RSS'} [{unit}]")
+        if len({r[info['x_key']] for r in rows}) > 1:
+            ax.legend(title=" / ".join(info["series"]), fontsize=8)
+        if any(r.get("seed") is not None for r in rows) and info.get("repeats", 1) > 1:
+            title += f"  (mean of {info['repeats']} seeds, bars: min..max)"
+    else:
+        # Time responses of every run, overlaid (the paper's Fig. 5, 6, 10).
+        first = True
+        for r in rows:
+            cols = read_csv(exp_dir / r["case"] / "trace.csv")
+            if first:
+                ax.plot(cols["t_s"], cols["q_ref_rad_0"], "k--", lw=1.2, label="reference")
+                first = False
+            label = r["case"]
+            ax.plot(cols["t_s"], cols["q_rad_0"], lw=1.2,
+                    label=f"{label}: {'ISE' if metric == 'ise_rad2' else 'RSS'} {r[metric]:.4g} {unit}")
+        ax.set_xlabel("time [s]")
+        ax.set_ylabel("joint 0 angle [rad]")
+        ax.legend(fontsize=7, loc="upper right")
+    ax.grid(alpha=0.3)
+    ax.set_title(title, fontsize=10)
+    fig.tight_layout()
+    out = out or exp_dir / f"{info['name']}.png"
+    fig.savefig(out, dpi=110)
+    plt.close(fig)
+    return out

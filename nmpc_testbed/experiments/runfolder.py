@@ -1,0 +1,157 @@
+"""One folder per run, the same layout for sim and lab, every file written atomically.
+
+    meta.json        what ran: experiment, settings, profile (file form), versions,
+                     kernel, seeds, command line, status ("running", "complete", "partial")
+    trace.csv        the robot's truth at every tick with the reference and applied input
+    controller.csv   one row per controller step (state age, solve time, status, ...)
+    plant.csv        lab only: the plant node's own log
+    metrics.json     the scores (experiments.metrics) and counters
+    *.png            the figure(s) of the experiment
+
+The folder is created (and its writability proven) before anything moves; an
+interrupted run still gets every file, with status "partial" in meta.json.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from nmpc_testbed import __version__
+from nmpc_testbed.errors import RunError
+
+
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+def atomic_write_json(path: Path, data: Any) -> None:
+    atomic_write_bytes(path, (json.dumps(data, indent=2, default=_json_default) + "\n").encode())
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON serialisable: {type(o).__name__}")
+
+
+def columns_to_csv(cols: dict[str, np.ndarray]) -> bytes:
+    names = list(cols)
+    if not names:
+        return b"\n"
+    arrays = [np.asarray(cols[n]) for n in names]
+    n = len(arrays[0])
+    for name, a in zip(names, arrays, strict=True):
+        if len(a) != n:
+            raise ValueError(f"column {name!r} has {len(a)} rows, expected {n}")
+    # One vectorised formatting pass per column, then join rows: far faster than savetxt.
+    formatted = []
+    for a in arrays:
+        if a.dtype.kind in "iub":
+            formatted.append(a.astype(np.int64).astype(str))
+        else:
+            formatted.append(np.char.mod("%.9g", a.astype(float)))
+    body = "\n".join(",".join(row) for row in zip(*formatted, strict=True))
+    return (",".join(names) + "\n" + body + ("\n" if n else "")).encode()
+
+
+def read_csv(path: Path) -> dict[str, np.ndarray]:
+    path = Path(path)
+    with path.open() as f:
+        header = f.readline().strip().split(",")
+        data = np.loadtxt(f, delimiter=",", ndmin=2) if path.stat().st_size > 0 else np.empty((0, 0))
+    if data.size == 0:
+        return {h: np.empty(0) for h in header}
+    return {h: data[:, i] for i, h in enumerate(header)}
+
+
+def environment() -> dict[str, Any]:
+    import importlib.metadata as md
+
+    versions = {"nmpc-testbed": __version__, "python": sys.version.split()[0]}
+    for pkg in ("numpy", "scipy", "osqp", "daqp", "ur_rtde", "pyroute2"):
+        try:
+            versions[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            pass
+    return {"versions": versions, "kernel": platform.release(), "machine": platform.machine(),
+            "host": platform.node()}
+
+
+@dataclass
+class RunFolder:
+    path: Path
+    meta: dict[str, Any]
+
+    @classmethod
+    def create(cls, path: Path, meta: dict[str, Any], *, overwrite: bool = False) -> RunFolder:
+        """Make the folder and write meta.json (status running); fails before any motion."""
+        path = Path(path)
+        if (path / "meta.json").exists() and not overwrite:
+            raise RunError(f"{path}: a run folder is already there (choose another --out or "
+                           "remove it)")
+        try:
+            path.mkdir(parents=True, exist_ok=True)
+            probe = path / ".write-probe"
+            probe.write_bytes(b"x" * 4096)
+            probe.unlink()
+        except OSError as e:
+            raise RunError(f"{path}: cannot write the run folder ({e.strerror or e})") from None
+        full = {"status": "running", "started_wall_time_ns": time.time_ns(),
+                "command": sys.argv, **environment(), **meta}
+        rf = cls(path, full)
+        try:
+            atomic_write_json(path / "meta.json", full)
+        except OSError as e:
+            raise RunError(f"{path}: cannot write meta.json ({e.strerror or e})") from None
+        return rf
+
+    def write_table(self, name: str, cols: dict[str, np.ndarray]) -> Path:
+        p = self.path / f"{name}.csv"
+        atomic_write_bytes(p, columns_to_csv(cols))
+        return p
+
+    def write_json(self, name: str, data: Any) -> Path:
+        p = self.path / f"{name}.json"
+        atomic_write_json(p, data)
+        return p
+
+    def finish(self, status: str = "complete", **extra: Any) -> None:
+        self.meta.update(status=status, finished_wall_time_ns=time.time_ns(), **extra)
+        atomic_write_json(self.path / "meta.json", self.meta)
+
+
+def read_meta(path: Path) -> dict[str, Any]:
+    p = Path(path) / "meta.json"
+    try:
+        return json.loads(p.read_text())
+    except FileNotFoundError:
+        raise RunError(f"{path}: not a run folder (no meta.json)") from None
+    except (json.JSONDecodeError, OSError) as e:
+        raise RunError(f"{p}: cannot be read ({e})") from None

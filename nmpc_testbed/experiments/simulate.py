@@ -1,0 +1,173 @@
+"""``sim`` mode: the real nodes, packets and controller against a modelled plant and network.
+
+One process, discrete time, deterministic for a seed, no root. What is real: the
+controller (MPC with its solver, or PID), both nodes' logic (``ControllerCore``,
+``PlantCore``: buffers, compensation, watchdog), the packet encoding and
+authentication (``wire``). What is modelled: the robot (the mock's joint physics at
+500 Hz) and each direction of the network (``channel.Channel``: netem's semantics,
+the same class the lab's userspace engine uses).
+
+Timeline: the loop runs from ``-warmup_s`` (robot at rest, reference at its start) so
+it is closed before the reference moves at t = 0; the trace covers [0, duration].
+Within a tick, every packet due by then is delivered first (in release order; the
+controller answers at the packet's own arrival time), then the plant applies its
+command for the tick and, every state period, samples and sends the state.
+"""
+
+from __future__ import annotations
+
+import heapq
+import random
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from nmpc_testbed import wire
+from nmpc_testbed.channel import Channel
+from nmpc_testbed.experiments.metrics import Trace
+from nmpc_testbed.experiments.references import Reference
+from nmpc_testbed.nodes.controller import ControllerCore
+from nmpc_testbed.nodes.plant import PlantCore
+from nmpc_testbed.nodes.settings import LoopSettings, make_controller
+from nmpc_testbed.profiles import Impairment, Profile
+from nmpc_testbed.robot.base import speed_command_for_acceleration
+from nmpc_testbed.robot.simulated import SimulatedRobot
+
+# Ethernet (14) + IPv4 (20) + UDP (8) around each datagram: what netem's rate sees.
+L2_OVERHEAD_BYTES = 42
+WARMUP_S = 1.0
+
+
+@dataclass(frozen=True)
+class SimResult:
+    trace: Trace
+    controller_columns: dict[str, np.ndarray]
+    counters: dict
+    status_counts: dict[str, int]
+    clock: dict
+
+
+@dataclass(order=True)
+class _InFlight:
+    release_ns: int
+    order: int
+    direction: str = field(compare=False)
+    data: bytes = field(compare=False)
+
+
+def max_age_ns(profile: Profile) -> int:
+    """How old a genuine packet may be on arrival: the worst delay the profile can make."""
+    def worst(imp: Impairment) -> float:
+        return imp.delay_s + 4.0 * imp.jitter_s
+    steps = [profile.forward, profile.backward] + [
+        d for st in profile.schedule for d in (st.forward, st.backward)]
+    return round((max(worst(d) for d in steps) + 1.0) * 1e9)
+
+
+def _flip_bit(data: bytes, rng: random.Random) -> bytes:
+    b = bytearray(data)
+    i = rng.randrange(len(b) * 8)
+    b[i // 8] ^= 1 << (i % 8)
+    return bytes(b)
+
+
+def simulate(reference: Reference, profile: Profile, settings: LoopSettings, *,
+             duration_s: float, seed: int = 0, warmup_s: float = WARMUP_S,
+             controller=None) -> SimResult:
+    rng = random.Random(seed)
+    key = rng.randbytes(32)
+    tick_ns = round(settings.robot_period_s * 1e9)
+    t_start_ns = -round(warmup_s * 1e9)
+    n_ticks = round((duration_s + warmup_s) * 1e9 / tick_ns) + 1
+    now = [t_start_ns]
+
+    def clock() -> int:
+        return now[0]
+
+    age = max_age_ns(profile)
+    ctl = ControllerCore(
+        settings, controller or make_controller(settings), reference,
+        wire.Encoder(key, session=rng.getrandbits(63)),
+        wire.Decoder(key, max_age_ns=age, max_future_ns=age),
+        t0_ns=0, clock_ns=clock)
+    plant = PlantCore(settings, wire.Encoder(key, session=rng.getrandbits(63)),
+                      wire.Decoder(key, max_age_ns=age, max_future_ns=age))
+    robot = SimulatedRobot()
+    channels = {"forward": Channel(profile.forward, seed=rng.getrandbits(32)),
+                "backward": Channel(profile.backward, seed=rng.getrandbits(32))}
+    schedule = [(round(st.at_s * 1e9), st) for st in profile.schedule]
+    in_flight: list[_InFlight] = []
+    order = 0
+
+    def send(direction: str, data: bytes, at_ns: int) -> None:
+        nonlocal order
+        for d in channels[direction].offer(at_ns / 1e9, len(data) + L2_OVERHEAD_BYTES):
+            payload = _flip_bit(data, rng) if d.corrupted else data
+            order += 1
+            heapq.heappush(in_flight, _InFlight(max(at_ns, round(d.release_s * 1e9)), order,
+                                                direction, payload))
+
+    first_trace = round(warmup_s * 1e9 / tick_ns)
+    n_trace = n_ticks - first_trace
+    t_arr = np.empty(n_trace)
+    q_arr = np.empty((n_trace, 6))
+    qd_arr = np.empty((n_trace, 6))
+    u_arr = np.empty((n_trace, 6))
+    stopped_arr = np.empty(n_trace, dtype=bool)
+    age_arr = np.empty(n_trace)
+    every = settings.ticks_per_state
+    dt_tick = settings.robot_period_s
+    stop_accel = settings.stop_accel_rad_s2
+
+    for k in range(n_ticks):
+        t = t_start_ns + k * tick_ns
+        while schedule and schedule[0][0] <= t:
+            _, st = schedule.pop(0)
+            channels["forward"].reconfigure(st.forward)
+            channels["backward"].reconfigure(st.backward)
+        while in_flight and in_flight[0].release_ns <= t:
+            p = heapq.heappop(in_flight)
+            now[0] = p.release_ns
+            if p.direction == "forward":
+                plant.on_datagram(p.data, p.release_ns)
+            else:
+                reply = ctl.on_datagram(p.data, p.release_ns)
+                if reply is not None:
+                    send("forward", reply, p.release_ns)
+        now[0] = t
+        state = robot.read_state()
+        cmd = plant.command(t)
+        if cmd.stop:
+            robot.stop(stop_accel)
+        else:
+            qd_target, a = speed_command_for_acceleration(state.qd_rad_s, cmd.u_rad_s2, dt_tick)
+            robot.command_speed(qd_target, a, dt_tick)
+        if k % every == 0:
+            send("backward", plant.state_datagram(t, t, state), t)
+        i = k - first_trace
+        if i >= 0:
+            t_arr[i] = t / 1e9
+            q_arr[i] = state.q_rad
+            qd_arr[i] = state.qd_rad_s
+            u_arr[i] = 0.0 if cmd.stop else cmd.u_rad_s2
+            stopped_arr[i] = cmd.stop
+            age_arr[i] = (t - cmd.based_on_ns) / 1e9 if not cmd.stop else np.nan
+        robot.advance(dt_tick)
+
+    ref = reference.evaluate(t_arr)
+    trace = Trace(t_s=t_arr, q_rad=q_arr, qd_rad_s=qd_arr, q_ref_rad=ref[:, :, 0],
+                  qd_ref_rad_s=ref[:, :, 1], u_rad_s2=u_arr, stopped=stopped_arr,
+                  control_age_s=age_arr)
+    counters = {
+        "channel_forward": channels["forward"].counters(),
+        "channel_backward": channels["backward"].counters(),
+        "controller_rejected": dict(ctl.decoder.counts),
+        "plant_rejected": dict(plant.decoder.counts),
+        "controller_buffer": dict(ctl.buffer.counts),
+        "plant_buffer": dict(plant.buffer.counts),
+        "watchdog_trips": plant.watchdog_trips,
+        "robot_limit_hits": robot.physics.limit_hits,
+    }
+    return SimResult(trace=trace, controller_columns=ctl.log.columns() if ctl.log else {},
+                     counters=counters, status_counts=dict(ctl.status_counts),
+                     clock=ctl.clock_report())

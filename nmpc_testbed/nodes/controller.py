@@ -1,0 +1,183 @@
+"""The controller node: newest state in, control out, event-driven on state arrival.
+
+``ControllerCore`` is the node without I/O: it takes datagrams and times and returns
+datagrams, so the ``sim`` mode and the lab run the very same code. The UDP server that
+wraps it for the lab lives in ``nodes/server.py``.
+
+On each state packet that is newer than the one held (the paper's buffer):
+1. compensation ``paper``: predict the state forward by its measured age (known from its
+   sample time) with the inputs this node sent, assuming they act at once (the
+   controller cannot know the forward delay: the paper's design);
+   ``sequence``: the same, but assuming each input reached the plant after the measured
+   forward delay and applied element by element; ``none``: use the state as it is;
+2. solve (MPC or PID) from the predicted state with the reference over the horizon;
+3. send u0 (``paper``, ``none``) or the whole sequence (``sequence``), stamped with the
+   state's sample time and the time element 0 is meant for.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from nmpc_testbed import wire
+from nmpc_testbed.control.base import Controller
+from nmpc_testbed.control.compensation import InputHistory, predict_state
+from nmpc_testbed.experiments.references import Reference, horizon_reference
+from nmpc_testbed.nodes.buffer import LatestBuffer, NewestBuffer, Offer
+from nmpc_testbed.nodes.settings import LoopSettings
+
+
+class DelaySamples:
+    """Recent one-way delay samples from packet timestamps; a robust current value."""
+
+    def __init__(self, keep: int = 32) -> None:
+        self.samples: deque[int] = deque(maxlen=keep)
+        self.negative = 0
+
+    def add(self, delay_ns: int) -> None:
+        if delay_ns < 0:
+            # A negative one-way delay means the two clocks disagree: count it, so the
+            # node can warn that one-way delays cannot be trusted.
+            self.negative += 1
+        self.samples.append(delay_ns)
+
+    def median_s(self) -> float:
+        if not self.samples:
+            return 0.0
+        return max(0.0, float(np.median(self.samples)) / 1e9)
+
+
+@dataclass
+class ControllerLog:
+    """One row per controller step; lists, turned into columns at the end."""
+
+    rows: dict[str, list] = field(default_factory=lambda: {k: [] for k in CONTROLLER_COLUMNS})
+
+    def append(self, **values) -> None:
+        for k in CONTROLLER_COLUMNS:
+            self.rows[k].append(values[k])
+
+    def columns(self) -> dict[str, np.ndarray]:
+        cols: dict[str, np.ndarray] = {}
+        for k, v in self.rows.items():
+            a = np.asarray(v)
+            if a.ndim == 2:
+                for j in range(a.shape[1]):
+                    cols[f"{k}_{j}"] = a[:, j] if len(v) else np.empty(0)
+            else:
+                cols[k] = a
+        if not self.rows["t_recv_ns"]:
+            cols = {k: np.empty(0) for k in _flat_names()}
+        return cols
+
+    def __len__(self) -> int:
+        return len(self.rows["t_recv_ns"])
+
+
+CONTROLLER_COLUMNS = (
+    "t_recv_ns", "t_send_ns", "sample_time_ns", "state_age_s", "forward_delay_est_s",
+    "solve_time_us", "status_code", "q_rad", "qd_rad_s", "q_pred_rad", "qd_pred_rad_s", "u0_rad_s2",
+)
+STATUS_CODES = {"optimal": 0, "fallback-shifted": 1, "fallback-gain": 2, "invalid-input": 3}
+
+
+def _flat_names() -> list[str]:
+    out = []
+    for k in CONTROLLER_COLUMNS:
+        if k in ("q_rad", "qd_rad_s", "q_pred_rad", "qd_pred_rad_s", "u0_rad_s2"):
+            out += [f"{k}_{j}" for j in range(6)]
+        else:
+            out.append(k)
+    return out
+
+
+class ControllerCore:
+    def __init__(self, settings: LoopSettings, controller: Controller, reference: Reference,
+                 encoder: wire.Encoder, decoder: wire.Decoder, *, t0_ns: int,
+                 clock_ns: Callable[[], int] = time.time_ns, log: bool = True) -> None:
+        self.settings = settings
+        self.controller = controller
+        self.reference = reference
+        self.encoder = encoder
+        self.decoder = decoder
+        self.t0_ns = t0_ns
+        self.clock_ns = clock_ns
+        self.buffer = LatestBuffer() if settings.compensation == "none" else NewestBuffer()
+        self.history = InputHistory()
+        self.memory = None
+        self.forward_delay = DelaySamples()
+        self.backward_delay = DelaySamples()
+        self.rtt_ns: deque[int] = deque(maxlen=32)
+        self.status_counts: dict[str, int] = {}
+        self.peer: object | None = None
+        self.log = ControllerLog() if log else None
+        self._dt_ns = round(settings.dt_s * 1e9)
+
+    def _t(self, ns: int) -> float:
+        """Run time in seconds (relative to the reference's start, for float precision)."""
+        return (ns - self.t0_ns) / 1e9
+
+    def on_datagram(self, data: bytes, now_ns: int, peer: object = None) -> bytes | None:
+        """Handle one datagram; return the control datagram to send back, if any."""
+        pkt = self.decoder.decode(data, now_ns, expect=wire.Kind.STATE)
+        if isinstance(pkt, wire.Rejection):
+            return None
+        if self.buffer.offer(pkt) is not Offer.ACCEPTED:
+            return None
+        self.peer = peer
+        return self._step(pkt, now_ns)
+
+    def _step(self, pkt: wire.StatePacket, now_ns: int) -> bytes:
+        s = self.settings
+        if pkt.echo_send_time_ns:
+            t1, t2, t3 = pkt.echo_send_time_ns, pkt.echo_recv_time_ns, pkt.send_time_ns
+            self.forward_delay.add(t2 - t1)
+            self.backward_delay.add(now_ns - t3)
+            self.rtt_ns.append((now_ns - t1) - (t3 - t2))
+        x_s = np.column_stack([np.asarray(pkt.q_rad, dtype=float), np.asarray(pkt.qd_rad_s, dtype=float)])
+        t_now = self._t(now_ns)
+        t_sample = self._t(pkt.sample_time_ns)
+        forward_est = self.forward_delay.median_s() if s.compensation == "sequence" else 0.0
+        if s.compensation == "none":
+            x_hat = x_s
+        else:
+            segments = self.history.segments(t_sample, t_now, forward_est,
+                                             use_sequence=s.compensation == "sequence")
+            x_hat = predict_state(x_s, t_sample, t_now, segments)
+        ref = horizon_reference(self.reference, t_now, self.controller.horizon, self.controller.dt_s)
+        step = self.controller.step(t_now, x_hat, ref, self.memory)
+        self.memory = step.memory
+        self.status_counts[step.status] = self.status_counts.get(step.status, 0) + 1
+        u = step.u_sequence if s.compensation == "sequence" else step.u0[None, :]
+        send_ns = max(self.clock_ns(), now_ns)
+        out = self.encoder.control(sample_time_ns=pkt.sample_time_ns, send_time_ns=send_ns,
+                                   start_time_ns=now_ns, step_ns=self._dt_ns, u=u)
+        self.history.record(self._t(send_ns), t_now, s.dt_s, u)
+        # Anything sent more than a horizon plus a second before the oldest state we could
+        # still be handed cannot matter any more.
+        self.history.prune(t_sample - s.horizon * s.dt_s - 1.0)
+        if self.log is not None:
+            self.log.append(
+                t_recv_ns=now_ns, t_send_ns=send_ns, sample_time_ns=pkt.sample_time_ns,
+                state_age_s=(now_ns - pkt.sample_time_ns) / 1e9, forward_delay_est_s=forward_est,
+                solve_time_us=step.solve_time_s * 1e6, status_code=STATUS_CODES.get(step.status, 9),
+                q_rad=x_s[:, 0], qd_rad_s=x_s[:, 1], q_pred_rad=x_hat[:, 0], qd_pred_rad_s=x_hat[:, 1],
+                u0_rad_s2=step.u0,
+            )
+        return out
+
+    def clock_report(self) -> dict:
+        """What the packet timestamps say about the two clocks and the path."""
+        rtt = list(self.rtt_ns)
+        return {
+            "rtt_median_s": float(np.median(rtt)) / 1e9 if rtt else None,
+            "forward_delay_median_s": self.forward_delay.median_s() if self.forward_delay.samples else None,
+            "backward_delay_median_s": self.backward_delay.median_s() if self.backward_delay.samples else None,
+            "negative_one_way_samples": self.forward_delay.negative + self.backward_delay.negative,
+            "one_way_trusted": self.forward_delay.negative + self.backward_delay.negative == 0,
+        }
