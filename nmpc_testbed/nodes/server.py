@@ -1,0 +1,58 @@
+"""The controller node on a real UDP socket (lab, or a real rig by hand: ``serve``).
+
+Event-driven: it sleeps in ``poll`` until a datagram arrives, hands it to
+``ControllerCore`` and sends the control back to the address the newest state came
+from. Datagrams are read whole (up to 64 KiB) so oversized ones are seen and counted,
+never silently truncated into something that parses. A flood only costs the decode of
+each datagram; nothing in the loop blocks.
+"""
+
+from __future__ import annotations
+
+import select
+import socket
+import time
+from collections.abc import Callable
+
+from nmpc_testbed.nodes.controller import ControllerCore
+
+RECV_BYTES = 65536
+
+
+def bind_udp(address: str, port: int) -> socket.socket:
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+    sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
+    sock.bind((address, port))
+    sock.setblocking(False)
+    return sock
+
+
+def serve(core: ControllerCore, sock: socket.socket, *, until_ns: int | None = None,
+          should_stop: Callable[[], bool] = lambda: False,
+          clock_ns: Callable[[], int] = time.time_ns) -> dict:
+    """Run until ``until_ns`` (clock_ns time) or ``should_stop()``; return counters."""
+    poller = select.poll()
+    poller.register(sock, select.POLLIN)
+    sent = send_errors = 0
+    while not should_stop():
+        if until_ns is not None and clock_ns() >= until_ns:
+            break
+        if not poller.poll(100):
+            continue
+        # Drain everything queued: only the newest state matters, but each is counted.
+        while True:
+            try:
+                data, peer = sock.recvfrom(RECV_BYTES)
+            except BlockingIOError:
+                break
+            except OSError:
+                break
+            reply = core.on_datagram(data, clock_ns(), peer)
+            if reply is not None:
+                try:
+                    sock.sendto(reply, peer)
+                    sent += 1
+                except OSError:
+                    send_errors += 1
+    return {"sent": sent, "send_errors": send_errors}
