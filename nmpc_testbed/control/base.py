@@ -13,6 +13,13 @@ from typing import Any, Protocol
 
 import numpy as np
 
+# Default controller period and horizon. N = 30 steps of 50 ms span 1.5 s, the settling
+# scale of the paper's motions under these weights (see benchmarks/tune_control.py dt).
+DEFAULT_DT_S = 0.05
+DEFAULT_HORIZON = 30
+
+STATUSES = ("optimal", "fallback-shifted", "fallback-gain", "invalid-input")
+
 
 @dataclass(frozen=True, slots=True)
 class ControlStep:
@@ -21,8 +28,10 @@ class ControlStep:
     u0:          (6,) acceleration to apply now [rad/s^2], always within the limits.
     u_sequence:  (N, 6) the whole planned input sequence, u_sequence[0] == u0
                  (for PID: u0 repeated, it plans nothing).
-    status:      "optimal", or the fallback used: "fallback-shifted", "fallback-gain".
-    solve_time_s: wall time spent in the solver.
+    status:      "optimal" (the controller's normal output; for PID, its law), or the
+                 fallback used: "fallback-shifted", "fallback-gain"; or "invalid-input"
+                 (non-finite time, state or reference: u = 0).
+    solve_time_s: wall time spent in the step.
     memory:      to pass to the next step (warm start, integrator state).
     detail:      solver-specific facts worth logging (iterations, solver status text).
     """

@@ -1,0 +1,118 @@
+"""The paper's baseline, "NCS using PID": per joint an acceleration command
+
+    u = Kp e + Ki int(e) dt + Kd de,   e = r_q - q,  de = r_qd - qd,
+
+clipped to the UR5e acceleration bound (+-4 rad/s^2). The derivative term uses the
+measured velocity against the reference velocity, so a step in the reference angle
+gives no derivative kick. The integral advances with the real time elapsed between
+calls (from ``t_s``), not an assumed period: a late or skipped step integrates what
+really passed. Only ``reference[0]`` is used; the "plan" is u0 repeated N times.
+
+Anti-windup: conditional integration (clamping). The integral is not advanced in a
+step where the unclipped output is beyond the bound AND the error would push it further
+out; it resumes as soon as the output comes back inside or the error changes sign.
+
+Default gains (``PID_GAINS``) and how they were chosen: ``benchmarks/tune_control.py
+pid`` minimises the no-delay tracking error of the paper's two reference motions (a
+1 rad, 4 s sine on one joint; a multi-step of 0.5, 1, 1.5 and 2 rad steps, 3 s each)
+in a discrete closed loop: controller at dt = 50 ms, exact ZOH double-integrator plant
+sub-stepped at 500 Hz, no network delay, the same +-4 rad/s^2 bound. The objective is
+the sum of the two motions' mean squared angle errors, each divided by the MPC's own
+error on that motion (so both motions count equally). Nelder-Mead from a grid of
+starts, gains kept positive. Result (rerun the script to reproduce): see the numbers
+next to the constants.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from nmpc_testbed.control.base import DEFAULT_DT_S, DEFAULT_HORIZON, ControlStep
+from nmpc_testbed.control.model import N_JOINTS, UR5E, JointLimits, JointModel
+
+
+@dataclass(frozen=True, slots=True)
+class PidGains:
+    """Kp [1/s^2], Ki [1/s^3], Kd [1/s]: acceleration per rad, per rad s, per rad/s."""
+
+    kp: float
+    ki: float
+    kd: float
+
+
+# From ``python -m benchmarks.tune_control pid`` (dt = 50 ms, no delay); see the module
+# docstring for the procedure.
+PID_GAINS = PidGains(kp=37.0, ki=6.0, kd=13.0)
+
+
+@dataclass(frozen=True, slots=True)
+class PidMemory:
+    """t_s: time of the last step; integral: (6,) int(e) dt [rad s]."""
+
+    t_s: float
+    integral: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
+class Pid:
+    """The PID baseline for six joints; implements the ``Controller`` protocol."""
+
+    gains: PidGains = PID_GAINS
+    dt_s: float = DEFAULT_DT_S
+    horizon: int = DEFAULT_HORIZON
+    limits: JointLimits = UR5E
+    name: str = "pid"
+
+    @classmethod
+    def build(cls, model: JointModel, dt_s: float = DEFAULT_DT_S,
+              horizon: int = DEFAULT_HORIZON, gains: PidGains = PID_GAINS) -> Pid:
+        for label, value in (("kp", gains.kp), ("ki", gains.ki), ("kd", gains.kd)):
+            if not (math.isfinite(value) and value >= 0):
+                raise ValueError(f"PidGains.{label} must be finite and >= 0, got {value}")
+        if not (math.isfinite(dt_s) and dt_s > 0):
+            raise ValueError(f"dt_s must be finite and > 0, got {dt_s}")
+        if not (isinstance(horizon, int) and horizon >= 1):
+            raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
+        return cls(gains=gains, dt_s=dt_s, horizon=horizon, limits=model.limits)
+
+    def step(self, t_s: float, x0: np.ndarray, reference: np.ndarray, memory: Any) -> ControlStep:
+        """x0 (6, 2); reference (M, 6, 2) with M >= 1, row 0 used. Never raises on values."""
+        start = time.perf_counter()
+        x0 = np.asarray(x0, dtype=float)
+        reference = np.asarray(reference, dtype=float)
+        if x0.shape != (N_JOINTS, 2):
+            raise ValueError(f"x0 must have shape (6, 2), got {x0.shape}")
+        if reference.ndim != 3 or reference.shape[0] < 1 or reference.shape[1:] != (N_JOINTS, 2):
+            raise ValueError(f"reference must have shape (M, 6, 2), got {reference.shape}")
+        if not isinstance(memory, PidMemory) or memory.integral.shape != (N_JOINTS,):
+            memory = None
+        r0 = reference[0]
+        if not (math.isfinite(t_s) and np.isfinite(x0).all() and np.isfinite(r0).all()):
+            return self._result(np.zeros(N_JOINTS), "invalid-input", start, memory,
+                                "non-finite time, state or reference")
+        g, u_max = self.gains, self.limits.u_max_rad_s2
+        e = r0[:, 0] - x0[:, 0]
+        de = r0[:, 1] - x0[:, 1]
+        if memory is None:
+            integral, elapsed = np.zeros(N_JOINTS), 0.0
+        else:
+            integral, elapsed = memory.integral, max(0.0, t_s - memory.t_s)
+        proposed = integral + e * elapsed
+        u_free = g.kp * e + g.ki * proposed + g.kd * de
+        # Clamping: hold the integral where the output is saturated and e pushes it further.
+        winding = (np.abs(u_free) > u_max) & (np.sign(e) == np.sign(u_free))
+        integral = np.where(winding, integral, proposed)
+        u = np.clip(g.kp * e + g.ki * integral + g.kd * de, -u_max, u_max)
+        held = int(winding.sum())
+        return self._result(u, "optimal", start, PidMemory(t_s=t_s, integral=integral),
+                            f"integral held on {held} joint(s)" if held else "")
+
+    def _result(self, u0: np.ndarray, status: str, start: float, memory: Any,
+                detail: str) -> ControlStep:
+        return ControlStep(u0=u0, u_sequence=np.tile(u0, (self.horizon, 1)), status=status,
+                           solve_time_s=time.perf_counter() - start, memory=memory, detail=detail)
