@@ -35,7 +35,7 @@ from pathlib import Path
 from typing import ClassVar, Protocol, runtime_checkable
 
 from nmpc_testbed.errors import LabError, NoNetemError
-from nmpc_testbed.profiles import Impairment, Profile
+from nmpc_testbed.profiles import Impairment, Profile, RandomLoss, impairment_to_table
 
 DIRECTIONS = ("forward", "backward")
 
@@ -103,7 +103,7 @@ class ShapingEngine(Protocol):
 
     @classmethod
     def available(cls) -> tuple[bool, str]:
-        """Can this host run the engine; if not, why, and the fix (one line)."""
+        """Can this host run the engine; if not, "why; the fix" (one line)."""
         ...
 
     def check(self, forward: Impairment, backward: Impairment, source: str,
@@ -215,7 +215,8 @@ def select_engine(choice: str) -> EngineChoice:
         if ok:
             if name == "netem":
                 return EngineChoice(cls(), "engine netem (auto: the kernel has sch_netem)")
-            return EngineChoice(cls(), f"engine userspace (auto: falling back, {reasons[0]})")
+            because = reasons[0].split(";")[0]
+            return EngineChoice(cls(), f"engine userspace (auto: falling back from {because})")
         reasons.append(f"{name}: {why}")
     raise NoNetemError("no impairment engine can run here: " + "; ".join(reasons))
 
@@ -272,3 +273,62 @@ def resolve_limits(forward: Impairment, backward: Impairment,
         return replace(imp, limit_packets=auto_limit_packets(imp, pps))
 
     return one(forward), one(backward)
+
+
+# --------------------------------------------------------------------------- comparing
+
+
+def canonical(imp: Impairment) -> Impairment:
+    """One spelling of an impairment among equivalent ones (what an engine reports).
+
+    tc's rule that reordering without a gap means gap 1; settings that mean nothing
+    without their base (a reorder/corrupt correlation at 0 %, a distribution or delay
+    correlation without jitter, 0 % random loss) are dropped.
+    """
+    if imp.reorder > 0 and imp.reorder_gap == 0:
+        imp = replace(imp, reorder_gap=1)
+    if imp.reorder == 0:
+        imp = replace(imp, reorder_correlation=0.0, reorder_gap=0)
+    if imp.corrupt == 0:
+        imp = replace(imp, corrupt_correlation=0.0)
+    if imp.duplicate == 0:
+        imp = replace(imp, duplicate_correlation=0.0)
+    if isinstance(imp.loss, RandomLoss) and imp.loss.prob == 0:
+        imp = replace(imp, loss=None)
+    if imp.jitter_s == 0:
+        imp = replace(imp, distribution="uniform", delay_correlation=0.0)
+    return imp
+
+
+# Absolute tolerances per file key: a kernel unit of rounding (1 ns, 1 byte/s,
+# 1/(2**32 - 1)) and a little more.
+_TOLERANCE = {"delay_ms": 1e-5, "jitter_ms": 1e-5, "rate_mbit": 1e-5}
+_PCT_TOLERANCE = 1e-6
+
+
+def impairment_differences(want: Impairment, got: Impairment, direction: str) -> list[str]:
+    """Where ``got`` (read back) differs from ``want`` beyond rounding, in file terms.
+
+    [] when they agree. Each entry names the file key: "forward.delay_ms: asked 100.0,
+    in force 99.0".
+    """
+    a = impairment_to_table(canonical(want), full=True)
+    b = impairment_to_table(canonical(got), full=True)
+    out = []
+    for key in sorted(a.keys() | b.keys()):
+        x, y = a.get(key), b.get(key)
+        if isinstance(x, dict) or isinstance(y, dict):
+            if not (isinstance(x, dict) and isinstance(y, dict)) or x["model"] != y["model"]:
+                out.append(f"{direction}.loss: asked {x!r}, in force {y!r}")
+                continue
+            for k in sorted(x.keys() - {"model"}):
+                if not math.isclose(x[k], y.get(k, 0.0), abs_tol=_PCT_TOLERANCE):
+                    out.append(f"{direction}.loss.{k}: asked {x[k]!r}, in force {y.get(k)!r}")
+            continue
+        if isinstance(x, int | float) and isinstance(y, int | float):
+            tol = _TOLERANCE.get(key, _PCT_TOLERANCE if key.endswith("_pct") else 0.0)
+            if not math.isclose(x, y, abs_tol=tol):
+                out.append(f"{direction}.{key}: asked {x!r}, in force {y!r}")
+        elif x != y:
+            out.append(f"{direction}.{key}: asked {x!r}, in force {y!r}")
+    return out
