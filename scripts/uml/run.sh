@@ -1,0 +1,67 @@
+#!/usr/bin/env bash
+# Run a command inside a User-Mode Linux guest whose kernel has sch_netem.
+#
+#   scripts/uml/run.sh [--mem SIZE] [--modules LIST] -- COMMAND [ARG...]
+#
+# The guest boots Debian's user-mode-linux kernel with the host's / as its read-only
+# root (hostfs) and this checkout mounted read-write; guest-init.sh loads the modules
+# and runs COMMAND as root in the checkout. The guest prints to this terminal; its exit
+# status comes back through a file in the checkout, because UML itself always exits 0.
+# Needs: user-mode-linux and busybox-static (scripts/bootstrap.sh installs them).
+set -euo pipefail
+here=$(cd "$(dirname "$0")" && pwd)
+checkout=$(cd "$here/../.." && pwd)
+
+mem=1024M
+# Leaves first is fine: guest-init.sh pulls in what each one depends on.
+modules=sch_netem,veth,bridge,ifb,sch_ingress,cls_matchall,cls_u32,act_mirred,sch_tbf
+while [ $# -gt 0 ]; do
+    case "$1" in
+        --mem) mem=$2; shift 2 ;;
+        --modules) modules=$2; shift 2 ;;
+        --) shift; break ;;
+        -h|--help) sed -n '2,11p' "$0"; exit 0 ;;
+        *) break ;;
+    esac
+done
+if [ $# -eq 0 ]; then
+    echo "usage: $0 [--mem SIZE] [--modules LIST] -- COMMAND [ARG...]" >&2
+    exit 2
+fi
+kernel=$(command -v linux.uml || command -v linux || true)
+if [ -z "$kernel" ] || [ ! -x /bin/busybox ]; then
+    echo "uml: needs Debian's user-mode-linux and busybox-static (run scripts/bootstrap.sh as root)" >&2
+    exit 125
+fi
+
+# Debian's UML 6.1 dies on hosts with AMX unless its XSAVE requests are completed
+# (see xstate-shim.c); build the shim once per source change.
+shim_dir="$checkout/build/uml"
+shim="$shim_dir/xstate-shim.so"
+if [ ! -f "$shim" ] || [ "$here/xstate-shim.c" -nt "$shim" ]; then
+    mkdir -p "$shim_dir"
+    if ! cc -O2 -shared -fPIC -Wall -o "$shim.tmp" "$here/xstate-shim.c" -ldl; then
+        echo "uml: cannot build $here/xstate-shim.c (needs gcc and libc6-dev)" >&2
+        exit 125
+    fi
+    mv "$shim.tmp" "$shim"
+fi
+
+# Each run gets its own status file, so concurrent runs do not read each other's.
+mkdir -p "$checkout/.ci"
+rc_file=$(mktemp "$checkout/.ci/uml-XXXXXX.rc")
+trap 'rm -f "$rc_file"' EXIT
+echo "none" > "$rc_file"
+job=$(printf '%q ' "$@" | base64 -w0)
+
+# UML keeps its memory in a file under TMPDIR; the kernel copies stdin/stdout as con0.
+LD_PRELOAD="$shim" "$kernel" mem="$mem" root=/dev/root rootfstype=hostfs rootflags=/ ro \
+    init="$here/guest-init.sh" con=null con0=fd:0,fd:1 quiet \
+    nmpc_checkout="$checkout" nmpc_rc="$rc_file" nmpc_modules="$modules" nmpc_job="$job" \
+    </dev/null
+
+rc=$(cat "$rc_file")
+case "$rc" in
+    ''|none|*[!0-9]*) echo "uml: the guest did not report an exit status (crashed or killed)" >&2; exit 125 ;;
+esac
+exit "$rc"
