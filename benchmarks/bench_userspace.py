@@ -1,0 +1,368 @@
+"""The userspace (NFQUEUE) engine: delay error, loss and consumer CPU, measured with UDP.
+
+Profile: 100 ms forward / 200 ms backward / 5 % loss each way, at 1,000 and 10,000
+packets per second in both directions at once. One-way delay comes from real UDP
+probes between the controller and the plant namespaces: the sender stamps
+CLOCK_REALTIME ns into the payload just before ``sendto``, the receiver takes the
+kernel's receive timestamp (SO_TIMESTAMPNS, same clock: one host), so the delay is
+exact and receiver wake-up time is not in it. Delay error = measured - asked.
+Consumer CPU is its time on a CPU (/proc/PID/schedstat) over the window from the
+first send to the last release.
+
+Goals (issue 3): delay error p99 <= 0.5 ms at 1,000 and at 10,000 pps; consumer <= 30 %
+of one core at 10,000 pps; loss within 3 sigma of 5 % over >= 20,000 packets per
+direction.
+
+The probe sender and receiver are separate processes (``python -m
+benchmarks.bench_userspace send|recv ...``), each entering its namespace itself, so
+neither the GIL nor the orchestrating process sits between a stamp and its packet.
+``scratch_testbed`` builds a bare two-host bridge (pyroute2) for this and the lab tests
+until ``lab/topology.py`` offers its own.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import ctypes
+import json
+import math
+import os
+import shutil
+import socket
+import struct
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+PROBE = struct.Struct(">QQ")  # sequence number, CLOCK_REALTIME send time (ns)
+_SO_TIMESTAMPNS = 35
+_PR_SET_TIMERSLACK = 29
+_CLONE_NEWNET = 0x40000000
+
+
+# --------------------------------------------------------------------------- scratch net
+
+
+@dataclass(frozen=True, slots=True)
+class ScratchTestbed:
+    """Names of a bare testbed: switch namespace with a bridge, two hosts on veths."""
+
+    name: str
+    switch_netns: str
+    controller_netns: str
+    plant_netns: str
+    bridge: str
+    forward_port: str  # bridge port toward the plant
+    backward_port: str  # bridge port toward the controller
+    controller_ip: str
+    plant_ip: str
+    state_dir: Path
+
+    def ports(self):
+        from nmpc_testbed.lab.shaping import Ports
+
+        return Ports(testbed=self.name, switch_netns=self.switch_netns, bridge=self.bridge,
+                     forward_port=self.forward_port, backward_port=self.backward_port,
+                     state_dir=self.state_dir)
+
+
+@contextlib.contextmanager
+def scratch_testbed(name: str, subnet: str = "10.203.0") -> Iterator[ScratchTestbed]:
+    """Build the bare testbed and always remove it (namespaces take their links along)."""
+    from pyroute2 import IPRoute, netns
+
+    tb = ScratchTestbed(
+        name=name, switch_netns=f"{name}-sw", controller_netns=f"{name}-ctl",
+        plant_netns=f"{name}-plant", bridge=f"{name}-br", forward_port=f"{name}-pp",
+        backward_port=f"{name}-pc", controller_ip=f"{subnet}.1", plant_ip=f"{subnet}.2",
+        state_dir=Path(tempfile.mkdtemp(prefix=f"{name}-state-")))
+    made: list[str] = []
+    try:
+        for ns in (tb.switch_netns, tb.controller_netns, tb.plant_netns):
+            made.append(ns)
+            netns.create(ns)
+        with IPRoute(netns=tb.switch_netns, flags=0) as sw:
+            sw.link("add", ifname=tb.bridge, kind="bridge")
+            br = sw.link_lookup(ifname=tb.bridge)[0]
+            sw.link("set", index=br, state="up")
+            for port, host_ns, ip in ((tb.backward_port, tb.controller_netns, tb.controller_ip),
+                                      (tb.forward_port, tb.plant_netns, tb.plant_ip)):
+                sw.link("add", ifname=port, kind="veth",
+                        peer={"ifname": "eth0", "net_ns_fd": host_ns})
+                idx = sw.link_lookup(ifname=port)[0]
+                sw.link("set", index=idx, master=br, state="up")
+                with IPRoute(netns=host_ns, flags=0) as host:
+                    eth = host.link_lookup(ifname="eth0")[0]
+                    host.addr("add", index=eth, address=ip, prefixlen=24)
+                    host.link("set", index=eth, state="up")
+                    host.link("set", index=host.link_lookup(ifname="lo")[0], state="up")
+        yield tb
+    finally:
+        for ns in reversed(made):
+            with contextlib.suppress(OSError, FileNotFoundError):
+                netns.remove(ns)
+        shutil.rmtree(tb.state_dir, ignore_errors=True)
+
+
+# --------------------------------------------------------------------------- probes
+
+
+def _enter_netns(name: str) -> None:
+    libc = ctypes.CDLL(None, use_errno=True)
+    with open(f"/run/netns/{name}") as f:
+        if libc.setns(f.fileno(), _CLONE_NEWNET) != 0:
+            raise OSError(ctypes.get_errno(), f"setns {name}")
+    libc.prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0)
+
+
+def _send(netns: str, host: str, port: int, rate_pps: float, count: int, size: int,
+          start_file: Path | None = None) -> None:
+    _enter_netns(netns)
+    while start_file is not None and not start_file.exists():
+        time.sleep(0.001)
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
+    pad = b"\0" * max(0, size - PROBE.size)
+    dest = (host, port)
+    period_ns = int(1e9 / rate_pps)
+    t0 = time.monotonic_ns()
+    mono, real, pack, sendto = time.monotonic_ns, time.time_ns, PROBE.pack, s.sendto
+    i = 0
+    while i < count:
+        due = t0 + i * period_ns
+        now = mono()
+        if now < due:
+            time.sleep((due - now) / 1e9)
+            continue
+        # Everything due by now goes out, so a late wake-up does not lower the rate.
+        while i < count and t0 + i * period_ns <= now:
+            sendto(pack(i, real()) + pad, dest)
+            i += 1
+
+
+def _recv(netns: str, host: str, port: int, count: int, idle_s: float, out: Path) -> None:
+    import numpy as np
+
+    _enter_netns(netns)
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 16 << 20)
+    s.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+    s.bind((host, port))
+    out.with_suffix(".ready").write_text("1")
+    s.settimeout(idle_s)
+    seq = np.zeros(count * 2 + 16, dtype=np.int64)
+    sent = np.zeros_like(seq)
+    recv = np.zeros_like(seq)
+    n = 0
+    cmsg_space = socket.CMSG_SPACE(16)
+    while n < len(seq):
+        try:
+            data, anc, _flags, _addr = s.recvmsg(2048, cmsg_space)
+        except TimeoutError:
+            break
+        if len(data) < PROBE.size:
+            continue
+        seq[n], sent[n] = PROBE.unpack_from(data)
+        stamp = 0
+        for level, kind, value in anc:
+            if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS:
+                sec, nsec = struct.unpack("qq", value[:16])
+                stamp = sec * 1_000_000_000 + nsec
+        recv[n] = stamp or time.time_ns()
+        n += 1
+    np.savez(out, seq=seq[:n], sent=sent[:n], recv=recv[:n])
+
+
+@dataclass(frozen=True, slots=True)
+class ProbeResult:
+    """One direction's probes: what was sent, what came back, the delay error."""
+
+    direction: str
+    asked_delay_s: float
+    sent: int
+    received: int  # distinct sequence numbers
+    duplicates: int
+    reordered: int  # arrivals with a lower sequence number than one seen before
+    error_ms: tuple[float, ...]  # measured - asked, per received packet (first copy)
+
+    @property
+    def loss(self) -> float:
+        return 1.0 - self.received / self.sent if self.sent else 0.0
+
+    def error_quantile_ms(self, q: float) -> float:
+        import numpy as np
+
+        return float(np.quantile(np.asarray(self.error_ms), q)) if self.error_ms else math.nan
+
+    def summary(self) -> str:
+        import numpy as np
+
+        e = np.asarray(self.error_ms)
+        if not len(e):
+            return f"{self.direction}: sent {self.sent}, received 0"
+        return (f"{self.direction}: sent {self.sent}, received {self.received} "
+                f"(loss {100 * self.loss:.2f} %), dup {self.duplicates}, reordered "
+                f"{self.reordered}; delay error ms: median {np.median(e):+.3f}, p1 "
+                f"{np.quantile(e, 0.01):+.3f}, p99 {np.quantile(e, 0.99):+.3f}, max "
+                f"{e.max():+.3f}")
+
+
+def _result(direction: str, asked_delay_s: float, sent: int, data) -> ProbeResult:
+    import numpy as np
+
+    seq, t_sent, t_recv = data["seq"], data["sent"], data["recv"]
+    _, first = np.unique(seq, return_index=True)
+    first.sort()
+    reordered = int(np.sum(seq < np.maximum.accumulate(seq))) if len(seq) else 0
+    error_ms = (t_recv[first] - t_sent[first]) / 1e6 - asked_delay_s * 1e3
+    return ProbeResult(direction, asked_delay_s, sent, len(first), len(seq) - len(first),
+                       reordered, tuple(float(x) for x in error_ms))
+
+
+def _spawn(args: list[str]) -> subprocess.Popen:
+    root = Path(__file__).resolve().parents[1]
+    env = {**os.environ, "PYTHONPATH": str(root) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+    return subprocess.Popen([sys.executable, "-m", "benchmarks.bench_userspace", *args],
+                            cwd=root, env=env)
+
+
+@dataclass(frozen=True, slots=True)
+class ProbeRun:
+    """Both directions' probes, and the consumer's CPU while they were in flight."""
+
+    results: dict[str, ProbeResult]
+    window_s: float  # first send to last send + the longest delay
+    cpu_pct: float  # of one core, over the window; nan without a consumer pid
+
+
+def probe(tb: ScratchTestbed, rate_pps: float, count: int, delays_s: dict[str, float],
+          size: int = 64, port: int = 47000, consumer_pid: int | None = None) -> ProbeRun:
+    """Send ``count`` probes at ``rate_pps`` each way at once; measure both directions."""
+    import numpy as np
+
+    flows = {"forward": (tb.controller_netns, tb.plant_netns, tb.plant_ip),
+             "backward": (tb.plant_netns, tb.controller_netns, tb.controller_ip)}
+    work = Path(tempfile.mkdtemp(prefix="probe-"))
+    try:
+        idle_s = 1.0 + 2 * max(delays_s.values())
+        receivers = {}
+        for i, (d, (_src, dst, ip)) in enumerate(flows.items()):
+            receivers[d] = _spawn(["recv", "--netns", dst, "--host", ip, "--port",
+                                   str(port + i), "--count", str(count), "--idle-s",
+                                   str(idle_s), "--out", str(work / d)])
+        deadline = time.monotonic() + 20
+        while not all((work / f"{d}.ready").exists() for d in flows):
+            if time.monotonic() > deadline:
+                raise RuntimeError("probe receivers did not start")
+            time.sleep(0.01)
+        senders = [_spawn(["send", "--netns", src, "--host", ip, "--port", str(port + i),
+                           "--rate", str(rate_pps), "--count", str(count), "--size", str(size),
+                           "--start-file", str(work / "go")])
+                   for i, (src, _dst, ip) in enumerate(flows.values())]
+        time.sleep(0.3)  # let both senders import and wait on the start file
+        cpu0 = cpu_seconds(consumer_pid) if consumer_pid else math.nan
+        t0 = time.monotonic()
+        (work / "go").write_text("1")
+        for p in senders:
+            if p.wait(timeout=count / rate_pps + 60) != 0:
+                raise RuntimeError(f"probe sender failed ({p.returncode})")
+        time.sleep(max(delays_s.values()) + 0.02)
+        cpu1 = cpu_seconds(consumer_pid) if consumer_pid else math.nan
+        window = time.monotonic() - t0
+        for p in receivers.values():
+            if p.wait(timeout=60) != 0:
+                raise RuntimeError(f"probe receiver failed ({p.returncode})")
+        results = {d: _result(d, delays_s[d], count, np.load(work / f"{d}.npz")) for d in flows}
+        return ProbeRun(results, window, 100 * (cpu1 - cpu0) / window)
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+def cpu_seconds(pid: int) -> float:
+    """Time a process has been on a CPU, in seconds (/proc/PID/schedstat, exact).
+
+    Not utime + stime: this kernel accounts those by sampling at 250 Hz ticks, which is
+    far off for a process that runs in many short bursts.
+    """
+    return int(Path(f"/proc/{pid}/schedstat").read_text().split()[0]) / 1e9
+
+
+# --------------------------------------------------------------------------- benchmark
+
+
+def main() -> list:
+    from benchmarks.goals import Goal
+    from nmpc_testbed.lab.userspace import PID_FILE, UserspaceEngine
+    from nmpc_testbed.profiles import Impairment, RandomLoss
+
+    if os.geteuid() != 0:
+        print("bench_userspace: needs root (namespaces, NFQUEUE); skipped")
+        return []
+    forward = Impairment(delay_s=0.100, loss=RandomLoss(0.05))
+    backward = Impairment(delay_s=0.200, loss=RandomLoss(0.05))
+    engine = UserspaceEngine()
+    goals = []
+    print("profile: forward 100 ms + 5 % loss, backward 200 ms + 5 % loss; probes both "
+          "ways at once, 64-byte UDP payloads; one clock (exact one-way delays)")
+    with scratch_testbed(f"bu{os.getpid() % 10000}") as tb:
+        ports = tb.ports()
+        try:
+            engine.apply(ports, forward, backward, seed=20240607)
+            pid = int((tb.state_dir / PID_FILE).read_text())
+            for rate, count in ((1000, 20_000), (10_000, 40_000)):
+                run = probe(tb, rate, count, {"forward": 0.100, "backward": 0.200},
+                            consumer_pid=pid)
+                health = engine.health(ports)
+                print(f"-- {rate} pps x {count} each way at once ({2 * rate} pps through the "
+                      f"consumer); consumer CPU {run.cpu_pct:.1f} % of one core over "
+                      f"{run.window_s:.1f} s; health ok={health['ok']}, overruns "
+                      f"{health.get('overruns')}")
+                for r in run.results.values():
+                    print("   " + r.summary())
+                p99 = max(r.error_quantile_ms(0.99) for r in run.results.values())
+                goals.append(Goal(f"userspace delay error p99 @ {rate} pps", p99, "<=", 0.5, "ms"))
+                if rate == 10_000:
+                    goals.append(Goal("userspace consumer CPU @ 10000 pps", run.cpu_pct, "<=",
+                                      30.0, "%"))
+                for r in run.results.values():
+                    sigma = math.sqrt(0.05 * 0.95 / r.sent)
+                    goals.append(Goal(f"userspace {r.direction} loss |error| @ {rate} pps "
+                                      f"(n={r.sent}), in sigmas", abs(r.loss - 0.05) / sigma,
+                                      "<=", 3.0))
+            print("counters:", json.dumps(engine.counters(ports)))
+        finally:
+            engine.remove(ports)
+    return goals
+
+
+def _cli(argv: list[str]) -> int:
+    parser = argparse.ArgumentParser(prog="python -m benchmarks.bench_userspace")
+    sub = parser.add_subparsers(dest="cmd", required=True)
+    for name in ("send", "recv"):
+        p = sub.add_parser(name)
+        p.add_argument("--netns", required=True)
+        p.add_argument("--host", required=True)
+        p.add_argument("--port", type=int, required=True)
+        p.add_argument("--count", type=int, required=True)
+        if name == "send":
+            p.add_argument("--rate", type=float, required=True)
+            p.add_argument("--size", type=int, default=64)
+            p.add_argument("--start-file", type=Path)
+        else:
+            p.add_argument("--idle-s", type=float, default=2.0)
+            p.add_argument("--out", type=Path, required=True)
+    a = parser.parse_args(argv)
+    if a.cmd == "send":
+        _send(a.netns, a.host, a.port, a.rate, a.count, a.size, a.start_file)
+    else:
+        _recv(a.netns, a.host, a.port, a.count, a.idle_s, a.out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_cli(sys.argv[1:]))
