@@ -244,7 +244,7 @@ Packet = StatePacket | ControlPacket
 
 def datagram_bytes(kind: Kind, steps: int = 0, authenticated: bool = True) -> int:
     """The length of a datagram of ``kind`` (with ``steps`` elements for CONTROL)."""
-    if kind is Kind.STATE:
+    if kind == Kind.STATE:
         size = HEADER_BYTES + STATE_PAYLOAD_BYTES
     else:
         size = HEADER_BYTES + CONTROL_PREFIX_BYTES + STEP_BYTES * steps
