@@ -16,14 +16,13 @@ direction.
 The probe sender and receiver are separate processes (``python -m
 benchmarks.bench_userspace send|recv ...``), each entering its namespace itself, so
 neither the GIL nor the orchestrating process sits between a stamp and its packet.
-``scratch_testbed`` builds a bare two-host bridge (pyroute2) for this and the lab tests
-until ``lab/topology.py`` offers its own.
+The testbed is the real one (``lab.topology.testbed``, two-host topology, userspace
+engine); ``probe`` is also what the lab tests of the engine measure with.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import ctypes
 import json
 import math
@@ -35,7 +34,6 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -43,70 +41,6 @@ PROBE = struct.Struct(">QQ")  # sequence number, CLOCK_REALTIME send time (ns)
 _SO_TIMESTAMPNS = 35
 _PR_SET_TIMERSLACK = 29
 _CLONE_NEWNET = 0x40000000
-
-
-# --------------------------------------------------------------------------- scratch net
-
-
-@dataclass(frozen=True, slots=True)
-class ScratchTestbed:
-    """Names of a bare testbed: switch namespace with a bridge, two hosts on veths."""
-
-    name: str
-    switch_netns: str
-    controller_netns: str
-    plant_netns: str
-    bridge: str
-    forward_port: str  # bridge port toward the plant
-    backward_port: str  # bridge port toward the controller
-    controller_ip: str
-    plant_ip: str
-    state_dir: Path
-
-    def ports(self):
-        from nmpc_testbed.lab.shaping import Ports
-
-        return Ports(testbed=self.name, switch_netns=self.switch_netns, bridge=self.bridge,
-                     forward_port=self.forward_port, backward_port=self.backward_port,
-                     state_dir=self.state_dir)
-
-
-@contextlib.contextmanager
-def scratch_testbed(name: str, subnet: str = "10.203.0") -> Iterator[ScratchTestbed]:
-    """Build the bare testbed and always remove it (namespaces take their links along)."""
-    from pyroute2 import IPRoute, netns
-
-    tb = ScratchTestbed(
-        name=name, switch_netns=f"{name}-sw", controller_netns=f"{name}-ctl",
-        plant_netns=f"{name}-plant", bridge=f"{name}-br", forward_port=f"{name}-pp",
-        backward_port=f"{name}-pc", controller_ip=f"{subnet}.1", plant_ip=f"{subnet}.2",
-        state_dir=Path(tempfile.mkdtemp(prefix=f"{name}-state-")))
-    made: list[str] = []
-    try:
-        for ns in (tb.switch_netns, tb.controller_netns, tb.plant_netns):
-            made.append(ns)
-            netns.create(ns)
-        with IPRoute(netns=tb.switch_netns, flags=0) as sw:
-            sw.link("add", ifname=tb.bridge, kind="bridge")
-            br = sw.link_lookup(ifname=tb.bridge)[0]
-            sw.link("set", index=br, state="up")
-            for port, host_ns, ip in ((tb.backward_port, tb.controller_netns, tb.controller_ip),
-                                      (tb.forward_port, tb.plant_netns, tb.plant_ip)):
-                sw.link("add", ifname=port, kind="veth",
-                        peer={"ifname": "eth0", "net_ns_fd": host_ns})
-                idx = sw.link_lookup(ifname=port)[0]
-                sw.link("set", index=idx, master=br, state="up")
-                with IPRoute(netns=host_ns, flags=0) as host:
-                    eth = host.link_lookup(ifname="eth0")[0]
-                    host.addr("add", index=eth, address=ip, prefixlen=24)
-                    host.link("set", index=eth, state="up")
-                    host.link("set", index=host.link_lookup(ifname="lo")[0], state="up")
-        yield tb
-    finally:
-        for ns in reversed(made):
-            with contextlib.suppress(OSError, FileNotFoundError):
-                netns.remove(ns)
-        shutil.rmtree(tb.state_dir, ignore_errors=True)
 
 
 # --------------------------------------------------------------------------- probes
@@ -240,13 +174,19 @@ class ProbeRun:
     cpu_pct: float  # of one core, over the window; nan without a consumer pid
 
 
-def probe(tb: ScratchTestbed, rate_pps: float, count: int, delays_s: dict[str, float],
-          size: int = 64, port: int = 47000, consumer_pid: int | None = None) -> ProbeRun:
-    """Send ``count`` probes at ``rate_pps`` each way at once; measure both directions."""
+def probe(tb, rate_pps: float, count: int, delays_s: dict[str, float], size: int = 64,
+          port: int = 47000, consumer_pid: int | None = None,
+          directions: tuple[str, ...] = ("forward", "backward")) -> ProbeRun:
+    """Send ``count`` probes at ``rate_pps`` each way at once; measure both directions.
+
+    ``tb`` is a running testbed (``lab.topology.TestbedState``).
+    """
     import numpy as np
 
-    flows = {"forward": (tb.controller_netns, tb.plant_netns, tb.plant_ip),
-             "backward": (tb.plant_netns, tb.controller_netns, tb.controller_ip)}
+    ctl, plant = tb.controller, tb.plant
+    flows = {"forward": (ctl.netns, plant.netns, plant.ip),
+             "backward": (plant.netns, ctl.netns, ctl.ip)}
+    flows = {d: flows[d] for d in directions}
     work = Path(tempfile.mkdtemp(prefix="probe-"))
     try:
         idle_s = 1.0 + 2 * max(delays_s.values())
@@ -295,48 +235,58 @@ def cpu_seconds(pid: int) -> float:
 # --------------------------------------------------------------------------- benchmark
 
 
+def consumer_pid(tb) -> int:
+    from nmpc_testbed.lab.userspace import PID_FILE
+
+    return int((tb.ports.state_dir / PID_FILE).read_text())
+
+
 def main() -> list:
     from benchmarks.goals import Goal
-    from nmpc_testbed.lab.userspace import PID_FILE, UserspaceEngine
-    from nmpc_testbed.profiles import Impairment, RandomLoss
+    from nmpc_testbed.lab.topology import testbed
+    from nmpc_testbed.profiles import load_topology, parse_profile
 
     if os.geteuid() != 0:
         print("bench_userspace: needs root (namespaces, NFQUEUE); skipped")
         return []
-    forward = Impairment(delay_s=0.100, loss=RandomLoss(0.05))
-    backward = Impairment(delay_s=0.200, loss=RandomLoss(0.05))
-    engine = UserspaceEngine()
+    profile = parse_profile({"seed": 20240607,
+                             "forward": {"delay_ms": 100, "loss_pct": 5},
+                             "backward": {"delay_ms": 200, "loss_pct": 5}}, "<bench_userspace>")
     goals = []
     print("profile: forward 100 ms + 5 % loss, backward 200 ms + 5 % loss; probes both "
           "ways at once, 64-byte UDP payloads; one clock (exact one-way delays)")
-    with scratch_testbed(f"bu{os.getpid() % 10000}") as tb:
-        ports = tb.ports()
-        try:
-            engine.apply(ports, forward, backward, seed=20240607)
-            pid = int((tb.state_dir / PID_FILE).read_text())
-            for rate, count in ((1000, 20_000), (10_000, 40_000)):
-                run = probe(tb, rate, count, {"forward": 0.100, "backward": 0.200},
-                            consumer_pid=pid)
-                health = engine.health(ports)
-                print(f"-- {rate} pps x {count} each way at once ({2 * rate} pps through the "
-                      f"consumer); consumer CPU {run.cpu_pct:.1f} % of one core over "
-                      f"{run.window_s:.1f} s; health ok={health['ok']}, overruns "
-                      f"{health.get('overruns')}")
-                for r in run.results.values():
-                    print("   " + r.summary())
-                p99 = max(r.error_quantile_ms(0.99) for r in run.results.values())
-                goals.append(Goal(f"userspace delay error p99 @ {rate} pps", p99, "<=", 0.5, "ms"))
-                if rate == 10_000:
-                    goals.append(Goal("userspace consumer CPU @ 10000 pps", run.cpu_pct, "<=",
-                                      30.0, "%"))
-                for r in run.results.values():
-                    sigma = math.sqrt(0.05 * 0.95 / r.sent)
-                    goals.append(Goal(f"userspace {r.direction} loss |error| @ {rate} pps "
-                                      f"(n={r.sent}), in sigmas", abs(r.loss - 0.05) / sigma,
-                                      "<=", 3.0))
-            print("counters:", json.dumps(engine.counters(ports)))
-        finally:
-            engine.remove(ports)
+    with testbed(load_topology("two-host"), profile, name=f"bu{os.getpid() % 10000}",
+                 engine="userspace") as tb:
+        from nmpc_testbed.lab.shaping import engine_by_name
+
+        engine = engine_by_name("userspace")
+        pid = consumer_pid(tb)
+        for rate, count in ((1000, 20_000), (10_000, 40_000), (5_000, 40_000)):
+            run = probe(tb, rate, count, {"forward": 0.100, "backward": 0.200},
+                        consumer_pid=pid)
+            health = engine.health(tb.ports)
+            print(f"-- {rate} pps x {count} each way at once ({2 * rate} pps through the "
+                  f"consumer): consumer CPU {run.cpu_pct:.1f} % of one core over "
+                  f"{run.window_s:.1f} s; health ok={health['ok']}, overruns "
+                  f"{health.get('overruns')}")
+            for r in run.results.values():
+                print("   " + r.summary())
+            p99 = max(r.error_quantile_ms(0.99) for r in run.results.values())
+            if rate == 5_000:  # the 10,000 pps goal read as the consumer's total
+                goals.append(Goal("userspace consumer CPU @ 10000 pps total (5000 each way)",
+                                  run.cpu_pct, "<=", 30.0, "%"))
+                continue
+            goals.append(Goal(f"userspace delay error p99 @ {rate} pps each way", p99, "<=",
+                              0.5, "ms"))
+            if rate == 10_000:
+                goals.append(Goal("userspace consumer CPU @ 10000 pps each way", run.cpu_pct,
+                                  "<=", 30.0, "%"))
+            for r in run.results.values():
+                sigma = math.sqrt(0.05 * 0.95 / r.sent)
+                goals.append(Goal(f"userspace {r.direction} loss |error| @ {rate} pps "
+                                  f"(n={r.sent}), in sigmas", abs(r.loss - 0.05) / sigma,
+                                  "<=", 3.0))
+        print("counters:", json.dumps(engine.counters(tb.ports)))
     return goals
 
 

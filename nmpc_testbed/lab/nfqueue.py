@@ -287,7 +287,7 @@ class PacketParser:
         return result
 
     def _learn(self, data, start: int, end: int, result: tuple[int, ...]) -> None:
-        offsets, raw = [], []
+        offsets, raw, types = [], [], []
         ts_at = -1
         off = start + HEADERS_LEN
         last_type = -1
@@ -296,6 +296,7 @@ class PacketParser:
             offsets.append(off - start)
             raw.append(_U32_BE.unpack_from(data, off)[0])
             last_type = atype & 0x3FFF
+            types.append(last_type)
             if last_type == NFQA_CAP_LEN:
                 return
             if last_type == NFQA_TIMESTAMP:
@@ -309,7 +310,7 @@ class PacketParser:
             header_fmt += f"{o - pos}xI" if o > pos else "I"
             pos = o + 4
         value_fmt = ">18xH4xI"  # queue number (nfgenmsg res_id), packet id (first attribute)
-        if offsets[0] != HEADERS_LEN:
+        if offsets[0] != HEADERS_LEN or types[0] != NFQA_PACKET_HDR:
             return
         if ts_at >= 0:
             value_fmt += f"{ts_at - 28}xqq" if ts_at > 28 else "qq"

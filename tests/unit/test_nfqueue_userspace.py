@@ -1,0 +1,138 @@
+"""The NFQUEUE engine's parts that need no root: what it refuses, its rules, its codec."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+from hypothesis import given
+from hypothesis import strategies as st
+
+from nmpc_testbed.errors import ProfileError
+from nmpc_testbed.lab import userspace as us
+from nmpc_testbed.lab.shaping import Ports, ShapingEngine, auto_limit_packets
+from nmpc_testbed.profiles import (
+    GilbertElliottLoss,
+    Impairment,
+    MarkovLoss,
+    RandomLoss,
+    load_profile,
+    parse_profile,
+)
+
+PORTS = Ports(testbed="nt", switch_netns="nt-sw", bridge="nt-br", forward_port="nt-plant",
+              backward_port="nt-ctl", state_dir=Path("/run/nmpc-testbed/nt.d"))
+
+
+def test_it_is_a_shaping_engine():
+    assert isinstance(us.UserspaceEngine(), ShapingEngine)
+    assert us.UserspaceEngine.name == "userspace"
+
+
+@pytest.mark.parametrize("direction", ["forward", "backward"])
+@pytest.mark.parametrize("table,field", [
+    ({"duplicate_pct": 1}, "duplicate_pct"),
+    ({"path": "ingress", "delay_ms": 5}, "path"),
+])
+def test_check_refuses_what_it_cannot_honour_naming_the_field(direction, table, field):
+    profile = parse_profile({direction: table}, "profiles/x.toml")
+    with pytest.raises(ProfileError) as e:
+        us.UserspaceEngine().check(profile.forward, profile.backward, profile.source)
+    assert e.value.source == "profiles/x.toml"
+    assert e.value.field == f"{direction}.{field}"
+    assert "userspace engine" in str(e.value)
+
+
+def test_check_accepts_everything_else_netem_has():
+    profile = parse_profile({
+        "forward": {"delay_ms": 50, "jitter_ms": 5, "distribution": "pareto",
+                    "delay_correlation_pct": 20, "loss": {"model": "gemodel", "p_pct": 1},
+                    "reorder_pct": 10, "reorder_gap": 3, "corrupt_pct": 1, "rate_mbit": 10,
+                    "limit_packets": 5000},
+        "backward": {"delay_ms": 200, "loss": {"model": "state", "p13_pct": 2}},
+    }, "<test>")
+    engine = us.UserspaceEngine()
+    engine.check(profile.forward, profile.backward, profile.source)
+    lines = engine.plan(PORTS, profile.forward, profile.backward, seed=7)
+    assert any("seed 14" in x and x.startswith("forward: queue 1") for x in lines)
+    assert any("seed 15" in x and x.startswith("backward: queue 2") for x in lines)
+
+
+def test_every_shipped_profile_fits_or_is_refused_by_name():
+    for path in sorted(Path("profiles").glob("*.toml")):
+        p = load_profile(path)
+        try:
+            us.UserspaceEngine().check(p.forward, p.backward, p.source)
+        except ProfileError as e:
+            assert e.source == str(path) and e.field.split(".")[0] in ("forward", "backward")
+
+
+def test_rules_queue_by_the_port_a_packet_leaves_by_and_never_bypass():
+    specs = us.rule_specs(PORTS)
+    assert specs == [
+        f"-A {us.CHAIN} -m physdev --physdev-out nt-plant --physdev-is-bridged "
+        "-j NFQUEUE --queue-num 1",
+        f"-A {us.CHAIN} -m physdev --physdev-out nt-ctl --physdev-is-bridged "
+        "-j NFQUEUE --queue-num 2",
+    ]
+    assert not any("bypass" in s for s in specs)
+    script = us._restore_script(PORTS)
+    assert script.startswith("*filter\n:NMPC-USERSPACE - [0:0]\n") and script.endswith("COMMIT\n")
+
+
+def test_plan_names_every_rule_the_consumer_and_its_records():
+    lines = us.UserspaceEngine().plan(PORTS, Impairment(delay_s=0.1), Impairment(delay_s=0.2))
+    text = "\n".join(lines)
+    for tool in ("iptables-nft", "ip6tables-nft"):
+        assert f"netns nt-sw: {tool} -I FORWARD 1 -j {us.CHAIN}" in text
+    assert "/run/nmpc-testbed/nt.d/userspace.pid" in text and "userspace.sock" in text
+    assert "random, recorded at apply" in text
+
+
+def test_limit_defaults_to_the_shared_formula_and_kernel_queue_is_larger():
+    imp = Impairment(delay_s=0.2)
+    assert us.limit_packets(imp) == auto_limit_packets(imp) == 6000
+    assert us.limit_packets(Impairment(delay_s=0.2, limit_packets=50)) == 50
+    assert us.kernel_queue_maxlen(6000) > 6000
+
+
+def test_direction_seeds_differ_and_repeat():
+    assert us.direction_seed(5, "forward") != us.direction_seed(5, "backward")
+    assert us.direction_seed(5, "forward") == us.direction_seed(5, "forward")
+    assert us.direction_seed(5, "backward") != us.direction_seed(6, "forward")
+
+
+def test_lazy_reading_only_when_no_packet_can_be_due_soon():
+    assert us.min_hold_s(Impairment(delay_s=0.1)) == 0.1
+    assert us.min_hold_s(Impairment(delay_s=0.1, jitter_s=0.01)) == pytest.approx(0.09)
+    assert us.min_hold_s(Impairment(delay_s=0.1, jitter_s=0.01, distribution="normal")) == \
+        pytest.approx(0.06)
+    assert us.min_hold_s(Impairment(delay_s=0.1, reorder=0.1)) == 0.0
+
+
+losses = st.one_of(
+    st.none(),
+    st.builds(RandomLoss, st.floats(0, 1)),
+    st.builds(MarkovLoss, st.floats(0, 1), st.floats(0, 1), st.floats(0, 1), st.floats(0, 1),
+              st.floats(0, 1)),
+    st.builds(GilbertElliottLoss, st.floats(0, 1), st.floats(0, 1), st.floats(0, 1),
+              st.floats(0, 1)),
+)
+
+
+@given(delay=st.floats(0, 10), jitter=st.floats(0, 1), loss=losses,
+       rate=st.none() | st.floats(1, 1e11), limit=st.none() | st.integers(1, 10**7),
+       dist=st.sampled_from(["uniform", "normal", "pareto", "paretonormal"]))
+def test_impairment_json_round_trip_is_exact(delay, jitter, loss, rate, limit, dist):
+    imp = Impairment(delay_s=delay, jitter_s=jitter, distribution=dist, loss=loss,
+                     rate_bit_s=rate, limit_packets=limit, corrupt=0.25)
+    import json
+
+    assert us.impairment_from_json(json.loads(json.dumps(us.impairment_to_json(imp)))) == imp
+
+
+def test_impairment_json_names_bad_keys():
+    with pytest.raises(ValueError, match="delay"):
+        us.impairment_from_json({"delay": 1})
+    with pytest.raises(ValueError, match="loss.model"):
+        us.impairment_from_json({"loss": {"model": "burst"}})
