@@ -47,9 +47,9 @@ def _root(
 
 
 def _register() -> None:
-    from nmpc_testbed.cli import experiments, lab, nodes, robot
+    from nmpc_testbed.cli import experiments, lab, measure, nodes, robot
 
-    for module in (experiments, lab, robot, nodes):
+    for module in (experiments, lab, measure, robot, nodes):
         module.register(app)
 
 
