@@ -53,6 +53,11 @@ def _print_status(s: dict[str, Any]) -> None:
             typer.echo("differs from the request: " + "; ".join(s.get("differences", [])))
     for d, c in (s.get("counters") or {}).items():
         typer.echo(f"counters {d}: " + ", ".join(f"{k} {v}" for k, v in c.items()))
+    for label, report in (s.get("traffic") or {}).items():
+        from nmpc_testbed.lab.traffic import format_traffic
+
+        typer.echo(f"background traffic ({label}):")
+        typer.echo("  " + format_traffic(report).replace("\n", "\n  "))
 
 
 def register(app: typer.Typer) -> None:

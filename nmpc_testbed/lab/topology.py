@@ -635,6 +635,11 @@ def _build_locked(p: Plan, state_dir: Path) -> TestbedState:
         p.engine.apply(ports, p.forward, p.backward, seed=p.profile.seed)
         steps.tick()
         _verify(name, ports, p)
+        if p.profile.traffic:  # background traffic, after shaping (lab/traffic.py)
+            from nmpc_testbed.lab.traffic import DEFAULT_LABEL, start_traffic
+
+            start_traffic(load_state(name, state_dir), p.profile, label=DEFAULT_LABEL,
+                          state_dir=ports.state_dir)
         state.data["status"] = "ready"
         state.save()
     except BaseException:
@@ -750,6 +755,10 @@ def teardown_all(state_dir: Path = STATE_DIR) -> list[Teardown]:
 
 
 def _teardown_locked(name: str, state_dir: Path) -> Teardown:
+    # Background traffic first: its processes live in our namespaces (lab/traffic.py).
+    from nmpc_testbed.lab.traffic import stop_for_teardown
+
+    traffic_warnings = stop_for_teardown(engine_dir(name, state_dir))
     path = state_path(name, state_dir)
     if not path.exists():
         with contextlib.suppress(FileNotFoundError):
@@ -762,7 +771,7 @@ def _teardown_locked(name: str, state_dir: Path) -> Teardown:
     sf.save()
     removed: list[str] = []
     gone: list[str] = []
-    warnings: list[str] = []
+    warnings: list[str] = list(traffic_warnings)
     try:
         topology = parse_topology(data["topology"]["table"], data["topology"]["source"],
                                   data["topology"].get("name"))
@@ -999,6 +1008,9 @@ def status(name: str, state_dir: Path = STATE_DIR) -> dict[str, Any]:
     except LabError as e:
         out["in_force"] = None
         out["health"] = {**health, "ok": False, "detail": f"{health.get('detail', '')}; {e}"}
+    from nmpc_testbed.lab.traffic import status_for_testbed  # achieved rates (lab/traffic.py)
+
+    out["traffic"] = status_for_testbed(st.ports.state_dir)
     return out
 
 
