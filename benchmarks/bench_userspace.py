@@ -79,7 +79,8 @@ def _send(netns: str, host: str, port: int, rate_pps: float, count: int, size: i
             i += 1
 
 
-def _recv(netns: str, host: str, port: int, count: int, idle_s: float, out: Path) -> None:
+def _recv(netns: str, host: str, port: int, count: int, idle_s: float, first_wait_s: float,
+          out: Path) -> None:
     import numpy as np
 
     _enter_netns(netns)
@@ -88,7 +89,7 @@ def _recv(netns: str, host: str, port: int, count: int, idle_s: float, out: Path
     s.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
     s.bind((host, port))
     out.with_suffix(".ready").write_text("1")
-    s.settimeout(idle_s)
+    s.settimeout(first_wait_s)
     seq = np.zeros(count * 2 + 16, dtype=np.int64)
     sent = np.zeros_like(seq)
     recv = np.zeros_like(seq)
@@ -99,6 +100,7 @@ def _recv(netns: str, host: str, port: int, count: int, idle_s: float, out: Path
             data, anc, _flags, _addr = s.recvmsg(2048, cmsg_space)
         except TimeoutError:
             break
+        s.settimeout(idle_s)
         if len(data) < PROBE.size:
             continue
         seq[n], sent[n] = PROBE.unpack_from(data)
@@ -123,6 +125,9 @@ class ProbeResult:
     duplicates: int
     reordered: int  # arrivals with a lower sequence number than one seen before
     error_ms: tuple[float, ...]  # measured - asked, per received packet (first copy)
+    seq: tuple[int, ...] = ()  # of those packets, in order of arrival
+    send_ns: tuple[int, ...] = ()  # CLOCK_REALTIME
+    recv_ns: tuple[int, ...] = ()  # kernel receive timestamp, CLOCK_REALTIME
 
     @property
     def loss(self) -> float:
@@ -155,7 +160,9 @@ def _result(direction: str, asked_delay_s: float, sent: int, data) -> ProbeResul
     reordered = int(np.sum(seq < np.maximum.accumulate(seq))) if len(seq) else 0
     error_ms = (t_recv[first] - t_sent[first]) / 1e6 - asked_delay_s * 1e3
     return ProbeResult(direction, asked_delay_s, sent, len(first), len(seq) - len(first),
-                       reordered, tuple(float(x) for x in error_ms))
+                       reordered, tuple(float(x) for x in error_ms),
+                       tuple(int(x) for x in seq[first]), tuple(int(x) for x in t_sent[first]),
+                       tuple(int(x) for x in t_recv[first]))
 
 
 def _spawn(args: list[str]) -> subprocess.Popen:
@@ -176,7 +183,8 @@ class ProbeRun:
 
 def probe(tb, rate_pps: float, count: int, delays_s: dict[str, float], size: int = 64,
           port: int = 47000, consumer_pid: int | None = None,
-          directions: tuple[str, ...] = ("forward", "backward")) -> ProbeRun:
+          directions: tuple[str, ...] = ("forward", "backward"),
+          first_wait_s: float = 10.0) -> ProbeRun:
     """Send ``count`` probes at ``rate_pps`` each way at once; measure both directions.
 
     ``tb`` is a running testbed (``lab.topology.TestbedState``).
@@ -194,7 +202,8 @@ def probe(tb, rate_pps: float, count: int, delays_s: dict[str, float], size: int
         for i, (d, (_src, dst, ip)) in enumerate(flows.items()):
             receivers[d] = _spawn(["recv", "--netns", dst, "--host", ip, "--port",
                                    str(port + i), "--count", str(count), "--idle-s",
-                                   str(idle_s), "--out", str(work / d)])
+                                   str(idle_s), "--first-wait-s", str(first_wait_s),
+                                   "--out", str(work / d)])
         deadline = time.monotonic() + 20
         while not all((work / f"{d}.ready").exists() for d in flows):
             if time.monotonic() > deadline:
@@ -305,12 +314,13 @@ def _cli(argv: list[str]) -> int:
             p.add_argument("--start-file", type=Path)
         else:
             p.add_argument("--idle-s", type=float, default=2.0)
+            p.add_argument("--first-wait-s", type=float, default=10.0)
             p.add_argument("--out", type=Path, required=True)
     a = parser.parse_args(argv)
     if a.cmd == "send":
         _send(a.netns, a.host, a.port, a.rate, a.count, a.size, a.start_file)
     else:
-        _recv(a.netns, a.host, a.port, a.count, a.idle_s, a.out)
+        _recv(a.netns, a.host, a.port, a.count, a.idle_s, a.first_wait_s, a.out)
     return 0
 
 

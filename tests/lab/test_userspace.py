@@ -1,0 +1,265 @@
+"""The userspace (NFQUEUE) engine on a real testbed: UDP probes through the bridge.
+
+Each test builds a two-host testbed with ``lab.topology.testbed(..., engine=
+"userspace")`` and measures with real UDP probes between the controller and the plant
+namespaces (``benchmarks.bench_userspace.probe``: one clock, exact one-way delays).
+
+Stated tolerances (functional, not timing goals; those are in bench_userspace):
+the median delay error within +-1 ms of the asked delay, no packet earlier than 1 ms
+before its time, 90 % within +5 ms; loss within 3 sigma of the setting.
+"""
+
+from __future__ import annotations
+
+import importlib
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import pytest
+
+from nmpc_testbed.lab import topology as topo
+from nmpc_testbed.lab import userspace as us
+from nmpc_testbed.lab.shaping import engine_by_name
+from nmpc_testbed.profiles import Impairment, load_topology, parse_profile
+
+ROOT = Path(__file__).resolve().parents[2]
+MEDIAN_TOL_MS = 1.0
+EARLY_TOL_MS = 1.0
+P90_TOL_MS = 5.0
+
+
+@pytest.fixture(scope="module")
+def bench():
+    ok, why = us.UserspaceEngine.available()
+    if not ok:
+        pytest.skip(f"userspace engine cannot run here: {why}")
+    if str(ROOT) not in sys.path:
+        sys.path.insert(0, str(ROOT))
+    return importlib.import_module("benchmarks.bench_userspace")
+
+
+_names = iter(range(1000))
+
+
+@pytest.fixture
+def make_testbed(bench):
+    """Build testbeds from profile tables; every one is torn down after the test."""
+    made: list[str] = []
+
+    def make(table: dict):
+        name = f"uq{os.getpid() % 1000}{next(_names)}"
+        profile = parse_profile(table, "<test>")
+        made.append(name)
+        return topo.build(load_topology("two-host"), profile, name, engine="userspace")
+
+    yield make
+    for name in made:
+        topo.teardown(name)
+        assert not any(n.startswith(f"{name}-") for n in _netns_list()), "namespaces left"
+
+
+def _netns_list() -> list[str]:
+    return sorted(os.listdir("/run/netns")) if os.path.isdir("/run/netns") else []
+
+
+def _ruleset(netns: str) -> str:
+    out = []
+    for tool in ("iptables-nft", "ip6tables-nft"):
+        out.append(subprocess.run(["nsenter", f"--net=/run/netns/{netns}", tool, "-S"],
+                                  capture_output=True, text=True, check=True).stdout)
+    return "".join(out)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+    except OSError:
+        return False
+    return state != "Z"
+
+
+def _assert_delayed(r, asked_ms: float, profile: str) -> None:
+    import numpy as np
+
+    e = np.asarray(r.error_ms)
+    where = f"{r.direction} asked {asked_ms} ms ({profile}): {r.summary()}"
+    assert len(e), f"nothing arrived: {where}"
+    assert abs(np.median(e)) <= MEDIAN_TOL_MS, where
+    assert e.min() >= -EARLY_TOL_MS, where
+    assert np.quantile(e, 0.9) <= P90_TOL_MS, where
+
+
+def _assert_loss(r, prob: float, profile: str) -> None:
+    sigma = math.sqrt(prob * (1 - prob) / r.sent)
+    assert abs(r.loss - prob) <= 3 * sigma, (
+        f"{r.direction} loss {r.loss:.4f}, asked {prob} +- 3 sigma ({3 * sigma:.4f}); {profile}")
+
+
+# --------------------------------------------------------------------------- impairment
+
+
+def test_each_direction_gets_its_own_delay_and_loss(make_testbed, bench):
+    table = {"forward": {"delay_ms": 30, "loss_pct": 10}, "backward": {"delay_ms": 80}}
+    tb = make_testbed(table)
+    engine = engine_by_name("userspace")
+    run = bench.probe(tb, 1000, 4000, {"forward": 0.030, "backward": 0.080})
+    fwd, bwd = run.results["forward"], run.results["backward"]
+    _assert_delayed(fwd, 30, str(table))
+    _assert_delayed(bwd, 80, str(table))
+    _assert_loss(fwd, 0.10, str(table))
+    assert bwd.received == bwd.sent, f"backward has no loss set: {bwd.summary()}"
+    counters = engine.counters(tb.ports)
+    assert counters["forward"]["offered"] == fwd.sent, counters
+    assert counters["forward"]["dropped_loss"] == fwd.sent - fwd.received, counters
+    assert counters["forward"]["sent"] == fwd.received, counters
+    assert counters["backward"]["dropped_loss"] == 0, counters
+    assert counters["backward"]["sent"] == bwd.received, counters
+    # No seed in the profile: a random one, recorded and shown.
+    status = topo.status(tb.name)
+    assert status["health"]["ok"], status["health"]
+    assert isinstance(status["health"]["seed"], int)
+    assert status["matches_request"], status.get("differences")
+
+
+def test_a_seed_repeats_the_loss_pattern(make_testbed, bench):
+    table = {"seed": 99, "forward": {"delay_ms": 5, "loss_pct": 30}}
+    lost = []
+    for _ in range(2):
+        tb = make_testbed(table)
+        r = bench.probe(tb, 500, 300, {"forward": 0.005}, directions=("forward",)).results
+        lost.append(sorted(set(range(300)) - set(r["forward"].seq)))
+        topo.teardown(tb.name)
+    assert lost[0] == lost[1] and 50 < len(lost[0]) < 130
+
+
+def test_rate_serialises_by_frame_size(make_testbed, bench):
+    # 1000-byte payloads are 1042-byte frames (UDP 8 + IP 20 + Ethernet 14): 8.336 ms
+    # each at 1 Mbit/s, so a fast burst comes out spaced by that.
+    tb = make_testbed({"forward": {"rate_mbit": 1, "limit_packets": 100}})
+    r = bench.probe(tb, 2000, 40, {"forward": 0.0}, size=1000, directions=("forward",)).results
+    fwd = r["forward"]
+    assert fwd.received == 40, fwd.summary()
+    gaps_ms = sorted((b - a) / 1e6 for a, b in zip(fwd.recv_ns, fwd.recv_ns[1:], strict=False))
+    median = gaps_ms[len(gaps_ms) // 2]
+    assert abs(median - 8.336) <= 0.3, f"median gap {median:.3f} ms, want 8.336: {gaps_ms}"
+
+
+def test_corrupted_packets_fail_their_checksum_at_the_receiver(make_testbed, bench):
+    tb = make_testbed({"forward": {"delay_ms": 1, "corrupt_pct": 100}})
+    r = bench.probe(tb, 500, 200, {"forward": 0.001}, directions=("forward",),
+                    first_wait_s=2.0).results
+    counters = engine_by_name("userspace").counters(tb.ports)
+    assert counters["forward"]["corrupted"] == counters["forward"]["offered"] == 200, counters
+    assert r["forward"].received == 0, r["forward"].summary()
+    snmp = subprocess.run(["nsenter", f"--net=/run/netns/{tb.plant.netns}", "cat",
+                           "/proc/net/snmp"], capture_output=True, text=True, check=True).stdout
+    rows = [line.split() for line in snmp.splitlines()]
+    table = {}
+    for head, values in zip(rows[::2], rows[1::2], strict=False):
+        for k, v in zip(head[1:], values[1:], strict=False):
+            table[f"{head[0]}{k}"] = int(v)
+    refused = (table["Udp:InCsumErrors"] + table["Ip:InHdrErrors"] + table["Ip:InAddrErrors"]
+               + table["Ip:InUnknownProtos"] + table.get("Ip:InTruncatedPkts", 0)
+               + table["Udp:NoPorts"] + table["Ip:InDiscards"])
+    assert refused >= 150, f"the receiver's counters do not show the bad packets: {table}"
+
+
+# --------------------------------------------------------------------------- live change
+
+
+def test_live_change_keeps_queued_packets_and_the_consumer(make_testbed, bench):
+    tb = make_testbed({"forward": {"delay_ms": 200}, "backward": {"delay_ms": 10}})
+    pid = bench.consumer_pid(tb)
+    result = {}
+    thread = threading.Thread(target=lambda: result.update(run=bench.probe(
+        tb, 500, 1500, {"forward": 0.0}, directions=("forward",))))
+    thread.start()
+    time.sleep(1.3)  # probes start about 0.3 s after probe() is called
+    got = topo.apply_impairments(tb.name, Impairment(delay_s=0.020), Impairment(delay_s=0.010))
+    changed_ns = time.time_ns()
+    thread.join()
+    assert got["forward"].delay_s == 0.020
+    assert bench.consumer_pid(tb) == pid and _alive(pid), "the consumer was restarted"
+    fwd = result["run"].results["forward"]
+    assert fwd.received == fwd.sent == 1500, f"queued packets were dropped: {fwd.summary()}"
+    before = [(r - s) / 1e6 for s, r in zip(fwd.send_ns, fwd.recv_ns, strict=True)
+              if s < changed_ns - 250_000_000]
+    after = [(r - s) / 1e6 for s, r in zip(fwd.send_ns, fwd.recv_ns, strict=True)
+             if s > changed_ns + 50_000_000]
+    assert len(before) > 100 and len(after) > 500, (len(before), len(after))
+    assert all(abs(d - 200) <= P90_TOL_MS for d in sorted(before)[: int(0.9 * len(before))])
+    assert abs(sorted(before)[len(before) // 2] - 200) <= MEDIAN_TOL_MS, before[:20]
+    assert abs(sorted(after)[len(after) // 2] - 20) <= MEDIAN_TOL_MS, after[:20]
+
+
+# --------------------------------------------------------------------------- failure, removal
+
+
+def test_killed_consumer_fails_closed_and_health_says_so(make_testbed, bench):
+    tb = make_testbed({"forward": {"delay_ms": 5}, "backward": {"delay_ms": 5}})
+    engine = engine_by_name("userspace")
+    assert engine.health(tb.ports)["ok"]
+    pid = bench.consumer_pid(tb)
+    os.kill(pid, signal.SIGKILL)
+    deadline = time.monotonic() + 5
+    while _alive(pid) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    run = bench.probe(tb, 200, 200, {"forward": 0.005, "backward": 0.005}, first_wait_s=2.0)
+    for r in run.results.values():
+        assert r.received == 0, f"traffic passed without a consumer: {r.summary()}"
+    health = engine.health(tb.ports)
+    assert not health["ok"] and not health["alive"], health
+    assert "fail closed" in health["detail"] and health["rules"], health
+    status = topo.status(tb.name)
+    assert not status["health"]["ok"]
+    # A new apply starts a fresh consumer, and traffic flows again.
+    engine.apply(tb.ports, tb.forward, tb.backward)
+    assert engine.health(tb.ports)["ok"]
+    run = bench.probe(tb, 200, 100, {"forward": 0.005, "backward": 0.005})
+    assert all(r.received == 100 for r in run.results.values()), run.results
+
+
+def test_remove_leaves_no_process_rule_or_socket_even_after_a_crash(make_testbed, bench):
+    tb = make_testbed({"forward": {"delay_ms": 5}})
+    engine = engine_by_name("userspace")
+    state_dir = tb.ports.state_dir
+    pid = bench.consumer_pid(tb)
+    assert us.CHAIN in _ruleset(tb.switch_netns)
+    os.kill(pid, signal.SIGKILL)  # a crash: rules, pid file and socket file stay behind
+    while _alive(pid):
+        time.sleep(0.01)
+    assert (state_dir / us.SOCKET_FILE).exists()
+    engine.remove(tb.ports)
+    assert us.CHAIN not in _ruleset(tb.switch_netns)
+    assert not [p for p in state_dir.iterdir() if p.name.startswith("userspace")]
+    engine.remove(tb.ports)  # idempotent
+    # And a clean removal of a running consumer.
+    engine.apply(tb.ports, tb.forward, tb.backward)
+    pid = bench.consumer_pid(tb)
+    assert _alive(pid)
+    engine.remove(tb.ports)
+    assert not _alive(pid)
+    assert us.CHAIN not in _ruleset(tb.switch_netns)
+    assert not [p for p in state_dir.iterdir() if p.name.startswith("userspace")]
+    queues = subprocess.run(["nsenter", f"--net=/run/netns/{tb.switch_netns}", "cat",
+                             "/proc/net/netfilter/nfnetlink_queue"],
+                            capture_output=True, text=True).stdout
+    assert queues.strip() == "", f"queues still bound: {queues}"
+
+
+def test_consumer_does_not_outlive_its_namespace(make_testbed, bench):
+    from nmpc_testbed.lab import netns
+
+    tb = make_testbed({"forward": {"delay_ms": 5}})
+    pid = bench.consumer_pid(tb)
+    netns.remove_netns(tb.switch_netns)
+    deadline = time.monotonic() + 3
+    while _alive(pid) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    assert not _alive(pid), "the consumer kept a deleted namespace alive"
