@@ -19,9 +19,12 @@ Two backends, both built once in ``Mpc.build``:
   warm-started from the joint's previous active set, carried in ``MpcMemory.warm``.
 - ``osqp`` (the paper's solver): ONE sparse QP for all six joints (states and inputs as
   variables, dynamics as equalities), set up once; per step only q, l, u change, warm
-  started from the previous primal/dual pair in ``MpcMemory.warm``; tight tolerances and
-  polishing. OSQP keeps its adapted rho inside its workspace between steps, so its answer
-  depends on the call history within its tolerance only.
+  started from the previous primal/dual pair in ``MpcMemory.warm``. Tolerance 1e-6 with
+  polishing: the polished solution is the exact optimum of the active set OSQP found
+  (the dynamics equalities are always active, so polishing always runs); a solve whose
+  polish fails is still OSQP-optimal to 1e-6 and says so in ``detail``. OSQP keeps its
+  adapted rho inside its workspace between steps, so its answer depends on the call
+  history within its tolerance only.
 
 A failed or infeasible solve never raises: the step falls back to the previous optimal
 sequence shifted by the steps elapsed since it was computed (padded with zeros), and
@@ -191,13 +194,61 @@ def _gain(qp: CondensedQp) -> UnconstrainedGain:
     return UnconstrainedGain(k_state=k_state, k_reference=k_reference)
 
 
+@dataclass(frozen=True, slots=True)
+class _DataMaps:
+    """Linear maps of one joint's data row
+
+        d = (q0, qd0, r_0 angle, r_0 velocity, r_1 .. r_N (angle, velocity), 1, 0)
+
+    (length 2N + 6). The constant 1 lets affine laws be one product; r_0 has zero
+    weights (the cost does not use it) but a NaN/inf there still makes a product
+    non-finite (0 * inf = nan), which is how a step spots bad input.
+    """
+
+    u_opt: np.ndarray  # (N, D) unconstrained optimum U*
+    x_opt: np.ndarray  # (2N, D) its predicted states X*
+    f: np.ndarray  # (N, D) linear term f = G^T Qbar (Phi x0 - r)
+    free: np.ndarray  # (2N, D) free response Phi x0
+    const: int  # column of the constant 1
+
+
+def _data_maps(qp: CondensedQp, gain: UnconstrainedGain) -> _DataMaps:
+    n = qp.hessian.shape[0]
+    width = 2 * n + 6
+    u_opt = np.zeros((n, width))
+    u_opt[:, :2] = gain.k_state
+    u_opt[:, 4:4 + 2 * n] = gain.k_reference
+    free = np.zeros((2 * n, width))
+    free[:, :2] = qp.phi
+    x_opt = free + qp.gamma @ u_opt
+    qg = (qp.state_weight @ qp.gamma if qp.state_weight.ndim == 2
+          else qp.state_weight[:, None] * qp.gamma)
+    f = np.zeros((n, width))
+    f[:, :2] = qg.T @ qp.phi  # straight from the definition, not as -H U*
+    f[:, 4:4 + 2 * n] = -qg.T
+    return _DataMaps(u_opt=u_opt, x_opt=x_opt, f=f, free=free, const=2 * n + 4)
+
+
 class _DaqpBackend:
-    """Per-joint condensed QPs in one reused DAQP workspace (the QPs differ only in f and
-    the state-bound offsets, so one workspace serves every joint)."""
+    """Per-joint condensed QPs, for the joints whose unconstrained optimum breaks a bound.
+
+    First a certificate, then DAQP. Saturation at the start of the horizon (u_0 .. u_{k-1}
+    all at +u_max or all at -u_max, nothing else active) is by far the most common active
+    set in tracking transients. For each of these 2N active sets the equality-constrained
+    optimum and its multipliers are affine in the data row, precomputed here; the KKT
+    conditions (every bound met, every multiplier of the right sign) then reduce to one
+    product and one max. When they hold, that solution IS the QP optimum (convex QP,
+    KKT sufficient). The sets tried are the joint's previous one and its neighbours;
+    otherwise DAQP solves the joint, warm-started from the previous active set.
+    One DAQP workspace serves every joint (their QPs differ only in f and the bounds).
+    """
 
     name = "daqp"
+    # Bounds and multiplier signs may be met only to round-off; this is far inside the
+    # 1e-6 accuracy the inputs need.
+    _CERTIFY_TOL = 1e-9
 
-    def __init__(self, qp: CondensedQp) -> None:
+    def __init__(self, qp: CondensedQp, maps: _DataMaps) -> None:
         import daqp
 
         n = qp.hessian.shape[0]
@@ -207,7 +258,9 @@ class _DaqpBackend:
         zeros = np.zeros(3 * n, dtype=np.intc)
         self._upper0 = np.concatenate([np.full(n, qp.u_max), qp.x_bound])
         self._lower0 = -self._upper0
-        self._slow_map_t: np.ndarray | None = None  # set by Mpc (needs the step's data layout)
+        # One product per joint gives f and the free response (U rows carry none).
+        self._f_free_t = np.ascontiguousarray(
+            np.vstack([maps.f, np.zeros((n, maps.f.shape[1])), maps.free]).T)
         flag, _ = self._model.setup(np.ascontiguousarray(qp.hessian), np.zeros(n),
                                     np.ascontiguousarray(qp.gamma), self._upper0.copy(),
                                     self._lower0.copy(), zeros)
@@ -218,49 +271,123 @@ class _DaqpBackend:
         # Writable on purpose: DAQP's wrapper takes int buffers as writable memoryviews
         # (it copies them and never writes to them).
         self.empty_warm = np.zeros((N_JOINTS, 3 * n), dtype=np.intc)
+        self._regions, self._region_of = _saturation_regions(qp, maps, self._CERTIFY_TOL)
 
     def solve(self, data: np.ndarray, u_unconstrained: np.ndarray, joints: list[int],
               warm: Any) -> tuple[np.ndarray | None, Any, str]:
         """Solve the joints listed in ``joints``; the others keep their unconstrained
-        optimum (it is feasible there). ``data`` is the step's (6, 4 + 2N) rows of x0 and
-        references, ``u_unconstrained`` (6, N). Returns (U (6, N) or None, warm, detail)."""
+        optimum (it is feasible there). ``data`` is the step's (6, D) data rows,
+        ``u_unconstrained`` (6, N). Returns (U (6, N) or None, warm, detail)."""
         if not (isinstance(warm, np.ndarray) and warm.shape == self.empty_warm.shape
                 and warm.dtype == self.empty_warm.dtype):
             warm = self.empty_warm
-        n = self._n
-        # Per listed joint, one product gives f = -H U* and the free response phi x0;
-        # the bounds on (U, X) take the free response to the right-hand side.
-        g = data[joints] @ self._slow_map_t  # (k, N + 3N)
-        free = g[:, n:]
-        upper = self._upper0 - free
-        lower = self._lower0 - free
+        n, u_max = self._n, self._qp.u_max
         new_warm = self.empty_warm.copy()
         u = u_unconstrained.copy()
+        pending = []
+        certified = 0
+        for j in joints:
+            region = self._certify(data[j], warm[j], u_unconstrained[j, 0])
+            if region is None:
+                pending.append(j)
+                continue
+            certified += 1
+            u[j], new_warm[j] = region
         iterations = 0
-        u_max = self._qp.u_max
-        for row, j in enumerate(joints):
-            f = g[row, :n]
-            x, fval, flag, info = self._solve_one(f, upper[row], lower[row], warm[j])
-            iterations += info["iterations"]
-            if flag != 1 and warm[j].any():
-                # A stale active set can make the start overdetermined: retry from empty.
-                x, fval, flag, info = self._solve_one(f, upper[row], lower[row],
-                                                      self.empty_warm[j])
+        if pending:
+            # Per joint, one product gives f and the free response; the bounds on (U, X)
+            # take the free response to the right-hand side.
+            g = data[pending] @ self._f_free_t  # (k, N + 3N)
+            free = g[:, n:]
+            upper = self._upper0 - free
+            lower = self._lower0 - free
+            for row, j in enumerate(pending):
+                f = g[row, :n]
+                x, fval, flag, info = self._solve_one(f, upper[row], lower[row], warm[j])
                 iterations += info["iterations"]
-            if flag != 1 or not math.isfinite(fval):
-                return None, warm, f"daqp joint {j}: {_DAQP_EXIT.get(flag, flag)}"
-            lam = info["lam"]
-            active = new_warm[j]
-            active[lam > 0] = _ACTIVE_UPPER
-            active[lam < 0] = _ACTIVE_LOWER
-            # The primal tolerance may leave |u| a hair above the bound.
-            u[j] = np.minimum(np.maximum(x, -u_max), u_max)
-        return u, new_warm, f"daqp joints={len(joints)} iterations={iterations}"
+                if flag != 1 and warm[j].any():
+                    # A stale active set can make the start overdetermined: retry from empty.
+                    x, fval, flag, info = self._solve_one(f, upper[row], lower[row],
+                                                          self.empty_warm[j])
+                    iterations += info["iterations"]
+                if flag != 1 or not math.isfinite(fval):
+                    return None, warm, f"daqp joint {j}: {_DAQP_EXIT.get(flag, flag)}"
+                lam = info["lam"]
+                active = new_warm[j]
+                active[lam > 0] = _ACTIVE_UPPER
+                active[lam < 0] = _ACTIVE_LOWER
+                u[j] = x
+        # Tolerances and round-off may leave |u| a hair above the bound.
+        u = np.minimum(np.maximum(u, -u_max), u_max)
+        return u, new_warm, (f"constrained joints={len(joints)} certified={certified} "
+                             f"daqp={len(pending)} iterations={iterations}")
+
+    def _certify(self, d: np.ndarray, sense: np.ndarray,
+                 u0_unconstrained: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """The optimum if a saturation region near the previous active set certifies."""
+        n = self._n
+        previous = self._region_of.get(sense.tobytes())
+        if previous is None:
+            # Entering saturation (or leaving an unusual set): u_0 alone at its bound.
+            candidates = [(1, 1 if u0_unconstrained > 0 else -1)]
+        else:
+            k, sign = previous
+            # The saturated stretch most often stays, else shrinks by one step (the plan
+            # advances) or grows (a new error); measured on the benchmark's runs.
+            candidates = [(k, sign), (k - 1, sign), (k + 1, sign)]
+        for k, sign in candidates:
+            region = self._regions.get((k, sign))
+            if region is None:
+                continue
+            law, sense_row = region
+            out = d @ law
+            if out[n:].max() <= 0.0:
+                return out[:n], sense_row
+        return None
 
     def _solve_one(self, f: np.ndarray, upper: np.ndarray, lower: np.ndarray,
                    sense: np.ndarray) -> tuple:
         self._model.update(f=f, bupper=upper, blower=lower, sense=sense)
         return self._model.solve()
+
+
+def _saturation_regions(qp: CondensedQp, maps: _DataMaps, tol: float) -> tuple[dict, dict]:
+    """For k = 1..N and sign +-1: W = {u_0 .. u_{k-1} = sign u_max}. Returns
+    {(k, sign): (law (D, 7N + k), sense row)} and {sense bytes: (k, sign)}.
+
+    With S = Hinv[:k, :k], lambda = S^-1 (U*_W - sign u_max) and
+    U = U* - Hinv[:, :k] lambda (the equality-constrained optimum). ``law`` maps a data row
+    to (U, then the certificate rows): every row but the first N must be <= 0 for KKT:
+    U and X within bounds (both signs, scaled to the bound) and sign * lambda >= 0.
+    """
+    n = qp.hessian.shape[0]
+    h_inv = np.linalg.inv(qp.hessian)
+    h_inv = 0.5 * (h_inv + h_inv.T)
+    const = np.zeros(maps.u_opt.shape[1])
+    const[maps.const] = 1.0
+    regions: dict = {}
+    region_of: dict = {}
+    for k in range(1, n + 1):
+        s_inv = np.linalg.inv(h_inv[:k, :k])
+        for sign in (1, -1):
+            target = sign * qp.u_max * np.outer(np.ones(k), const)  # (k, D)
+            lam = maps.u_opt[:k] - target  # S lambda = U*_W - sign u_max, then S^-1
+            lam = s_inv @ lam
+            u = maps.u_opt - h_inv[:, :k] @ lam  # (N, D)
+            x = maps.free + qp.gamma @ u
+            # Rows <= 0 iff feasible: (+-U - u_max) / u_max, (+-X - x_bound) / x_bound,
+            # and -sign lambda (scaled to be O(1)).
+            u_rows = np.vstack([u, -u]) / qp.u_max - np.outer(np.ones(2 * n), const)
+            xb = np.concatenate([qp.x_bound, qp.x_bound])[:, None]
+            x_rows = np.vstack([x, -x]) / xb - np.outer(np.ones(4 * n), const)
+            lam_rows = -sign * lam / qp.u_max
+            cert = np.vstack([u_rows, x_rows, lam_rows]) - tol * const
+            law = np.ascontiguousarray(np.vstack([u, cert]).T)  # (D, N + 6N + k)
+            sense_row = np.zeros(3 * n, dtype=np.intc)
+            sense_row[:k] = _ACTIVE_UPPER if sign > 0 else _ACTIVE_LOWER
+            regions[(k, sign)] = (law, sense_row)
+            region_of[sense_row.tobytes()] = (k, sign)
+    return regions, region_of
 
 
 class _OsqpBackend:
@@ -302,8 +429,9 @@ class _OsqpBackend:
         self._u_max = qp.u_max
         self._solver = osqp.OSQP()
         self._solver.setup(p, np.zeros(N_JOINTS * nv), a_all, self._lower, self._upper,
-                           verbose=False, eps_abs=1e-9, eps_rel=1e-9, polishing=True,
-                           polish_refine_iter=5, max_iter=20000, warm_starting=True)
+                           verbose=False, eps_abs=1e-6, eps_rel=1e-6, polishing=True,
+                           polish_refine_iter=3, check_termination=5, max_iter=20000,
+                           warm_starting=True)
         self._solved = 1  # OSQP_SOLVED
         self.n_vars = N_JOINTS * nv
         self.n_rows = N_JOINTS * nr
@@ -337,7 +465,7 @@ class Mpc:
     """The paper's MPC for six joints. Make one with ``Mpc.build``; then call ``step``."""
 
     __slots__ = ("name", "horizon", "dt_s", "solver", "weights", "model", "qp", "gain",
-                 "_backend", "_map_t", "_zero_seq")
+                 "_backend", "_map_t", "_const", "_zero_seq")
 
     def __init__(self, *, horizon: int, dt_s: float, solver: str, weights: MpcWeights,
                  model: DiscreteModel, qp: CondensedQp, gain: UnconstrainedGain,
@@ -352,22 +480,13 @@ class Mpc:
         self.gain = gain
         self._backend = backend
         n = horizon
-        # One map from a joint's data row (x0, r_0, r_1..r_N) to (U*, X*), the X rows
-        # scaled to the input bound, so the check of every constraint of all six joints
-        # is one product and one max. r_0 gets zero weights: the cost does not use it,
-        # but a NaN/inf there still makes the product non-finite (0 * inf = nan).
-        k = np.hstack([gain.k_state, np.zeros((n, 2)), gain.k_reference])  # (N, 4 + 2N)
-        x_map = np.hstack([qp.phi, np.zeros((2 * n, 2 + 2 * n))]) + qp.gamma @ k
-        scale = np.concatenate([np.ones(n), qp.u_max / qp.x_bound])[:, None]
-        self._map_t = np.ascontiguousarray((np.vstack([k, x_map]) * scale).T)  # (4 + 2N, 3N)
-        if isinstance(backend, _DaqpBackend):
-            # f = G^T Qbar (Phi x0 - r) straight from its definition, and the free response.
-            qg = (qp.state_weight @ qp.gamma if qp.state_weight.ndim == 2
-                  else qp.state_weight[:, None] * qp.gamma)
-            f_map = np.hstack([qg.T @ qp.phi, np.zeros((n, 2)), -qg.T])
-            free_map = np.zeros((3 * n, 4 + 2 * n))
-            free_map[n:, :2] = qp.phi
-            backend._slow_map_t = np.ascontiguousarray(np.vstack([f_map, free_map]).T)
+        # U* and X* of a data row in one product, the X rows scaled to the input bound,
+        # so the check of every constraint of all six joints is that product and one max.
+        maps = _data_maps(qp, gain)
+        scale = (qp.u_max / qp.x_bound)[:, None]
+        self._map_t = np.ascontiguousarray(np.vstack([maps.u_opt, maps.x_opt * scale]).T)
+        self._const = np.zeros((N_JOINTS, 1, 2))
+        self._const[:, 0, 0] = 1.0
         self._zero_seq = np.zeros((n, N_JOINTS))
         self._zero_seq.flags.writeable = False
 
@@ -386,7 +505,8 @@ class Mpc:
         dm = discretize(model, dt_s)
         qp = _condense(dm, horizon, weights)
         gain = _gain(qp)
-        backend = _DaqpBackend(qp) if solver == "daqp" else _OsqpBackend(dm, qp, weights)
+        backend = (_DaqpBackend(qp, _data_maps(qp, gain)) if solver == "daqp"
+                   else _OsqpBackend(dm, qp, weights))
         return cls(horizon=horizon, dt_s=dt_s, solver=solver, weights=weights, model=dm,
                    qp=qp, gain=gain, backend=backend)
 
@@ -416,9 +536,9 @@ class Mpc:
         if not isinstance(memory, MpcMemory) or memory.u_sequence.shape != (n, N_JOINTS):
             memory = None
         warm_in = None if memory is None else memory.warm
-        # One row per joint: x0 (angle, velocity), then (angle, velocity) of r_0 .. r_N.
-        data = np.concatenate((x0[:, None, :], reference.transpose(1, 0, 2)),
-                              axis=1).reshape(N_JOINTS, 2 * n + 4)
+        # One data row per joint (see _DataMaps): x0, r_0 .. r_N, the constant (1, 0).
+        data = np.concatenate((x0[:, None, :], reference.transpose(1, 0, 2), self._const),
+                              axis=1).reshape(N_JOINTS, 2 * n + 6)
         z = data @ self._map_t  # (6, 3N): U*, then X* scaled to the input bound
         z_abs = np.abs(z)
         z_max = z_abs.max()
@@ -439,7 +559,7 @@ class Mpc:
             infeasible = [j for j, value in enumerate(row_max) if value > u_max]
             u, warm, detail = backend.solve(data, u_unc, infeasible, warm_in)
         else:
-            u, warm, detail = backend.solve(x0, data[:, 4:], warm_in)
+            u, warm, detail = backend.solve(x0, data[:, 4:4 + 2 * n], warm_in)
         if u is not None:
             return self._optimal(t_s, u.T, warm, start, detail)
         return self._fallback(t_s, u_unc.T, memory, start, detail)
