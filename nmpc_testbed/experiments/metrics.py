@@ -7,8 +7,9 @@
   motion [rad^2]. The paper calls the ideal "the state the system should have"; we take the
   reference itself, so RSS measures tracking and network effects together, and is
   comparable across controllers.
-- overshoot and settling time per step (multi-step), phase lag (sine), and the ages of
-  what each side acted on (control age at the actuator, state age at the controller).
+- overshoot and settling time per step (multi-step), phase lag (sine), the RMS input
+  (a loop that tracks well in position can still chatter between the acceleration
+  bounds; this shows it), and the age of what the actuator acted on.
 Samples are the robot's ticks (500 Hz) so both metrics are means, independent of rate.
 """
 
@@ -75,6 +76,7 @@ class Metrics:
     stopped_fraction: float = 0.0
     max_abs_u_rad_s2: float = 0.0
     max_abs_qd_rad_s: float = 0.0
+    u_rms_rad_s2: float = 0.0  # RMS input on the moving joints: chatter shows here
     extra: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
@@ -164,6 +166,7 @@ def compute_metrics(trace: Trace, moving_joints: list[int], *, sine_period_s: fl
         stopped_fraction=float(np.mean(trace.stopped)),
         max_abs_u_rad_s2=float(np.max(np.abs(trace.u_rad_s2))),
         max_abs_qd_rad_s=float(np.max(np.abs(trace.qd_rad_s))),
+        u_rms_rad_s2=float(np.sqrt(np.mean(trace.u_rad_s2[:, moving_joints] ** 2))),
         extra=dict(extra or {}),
     )
 

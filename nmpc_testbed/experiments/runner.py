@@ -71,4 +71,4 @@ def run_case_sim(case: Case, out: Path | None, *, plot: bool = False) -> dict[st
 def _headline(m: Metrics) -> dict[str, Any]:
     return {"ise_rad2": m.ise_rad2, "rss_rad2": m.rss_rad2, "phase_lag_s": m.phase_lag_s,
             "max_overshoot_pct": max((s.overshoot_pct for s in m.steps), default=None),
-            "stopped_fraction": m.stopped_fraction}
+            "u_rms_rad_s2": m.u_rms_rad_s2, "stopped_fraction": m.stopped_fraction}

@@ -73,7 +73,9 @@ def _flip_bit(data: bytes, rng: random.Random) -> bytes:
 
 def simulate(reference: Reference, profile: Profile, settings: LoopSettings, *,
              duration_s: float, seed: int = 0, warmup_s: float = WARMUP_S,
-             controller=None) -> SimResult:
+             controller=None, skip_idle_ticks: bool = True) -> SimResult:
+    """Run the loop. ``skip_idle_ticks=False`` steps every tick one by one (the slow,
+    obvious way; the tests check that skipping gives the same trace)."""
     rng = random.Random(seed)
     key = rng.randbytes(32)
     tick_ns = round(settings.robot_period_s * 1e9)
@@ -119,7 +121,8 @@ def simulate(reference: Reference, profile: Profile, settings: LoopSettings, *,
     dt_tick = settings.robot_period_s
     stop_accel = settings.stop_accel_rad_s2
 
-    for k in range(n_ticks):
+    k = 0
+    while k < n_ticks:
         t = t_start_ns + k * tick_ns
         while schedule and schedule[0][0] <= t:
             _, st = schedule.pop(0)
@@ -137,22 +140,48 @@ def simulate(reference: Reference, profile: Profile, settings: LoopSettings, *,
         now[0] = t
         state = robot.read_state()
         cmd = plant.command(t)
-        if cmd.stop:
-            robot.stop(stop_accel)
-        else:
-            qd_target, a = speed_command_for_acceleration(state.qd_rad_s, cmd.u_rad_s2, dt_tick)
-            robot.command_speed(qd_target, a, dt_tick)
         if k % every == 0:
             send("backward", plant.state_datagram(t, t, state), t)
-        i = k - first_trace
-        if i >= 0:
-            t_arr[i] = t / 1e9
-            q_arr[i] = state.q_rad
-            qd_arr[i] = state.qd_rad_s
-            u_arr[i] = 0.0 if cmd.stop else cmd.u_rad_s2
-            stopped_arr[i] = cmd.stop
-            age_arr[i] = (t - cmd.based_on_ns) / 1e9 if not cmd.stop else np.nan
-        robot.advance(dt_tick)
+        # The command holds until the next thing that can change it: a packet's
+        # arrival, the next state sample, a schedule step, the plant's own deadline.
+        horizon_ns = [t_start_ns + (k // every + 1) * every * tick_ns]
+        if in_flight:
+            horizon_ns.append(in_flight[0].release_ns)
+        if schedule:
+            horizon_ns.append(schedule[0][0])
+        held = plant.holds_until_ns()
+        if held is not None:
+            horizon_ns.append(held)
+        next_k = min(n_ticks, max(k + 1, -(-(min(horizon_ns) - t_start_ns) // tick_ns)))
+        if not skip_idle_ticks:
+            next_k = k + 1
+        n = next_k - k
+        lo, hi = k - first_trace, next_k - first_trace
+        batch = None if cmd.stop else robot.accelerate(cmd.u_rad_s2, n, dt_tick)
+        if batch is not None:
+            q_ticks, qd_ticks = batch
+        else:
+            q_ticks, qd_ticks = np.empty((n, 6)), np.empty((n, 6))
+            for i in range(n):
+                st_i = robot.read_state() if i else state
+                q_ticks[i], qd_ticks[i] = st_i.q_rad, st_i.qd_rad_s
+                if cmd.stop:
+                    robot.stop(stop_accel)
+                else:
+                    qd_target, a = speed_command_for_acceleration(st_i.qd_rad_s, cmd.u_rad_s2, dt_tick)
+                    robot.command_speed(qd_target, a, dt_tick)
+                robot.advance(dt_tick)
+        if hi > 0:
+            a0 = max(lo, 0)
+            sl = slice(a0 - lo, n)
+            ts = t_start_ns + np.arange(k + (a0 - lo), next_k) * tick_ns
+            t_arr[a0:hi] = ts / 1e9
+            q_arr[a0:hi] = q_ticks[sl]
+            qd_arr[a0:hi] = qd_ticks[sl]
+            u_arr[a0:hi] = 0.0 if cmd.stop else cmd.u_rad_s2
+            stopped_arr[a0:hi] = cmd.stop
+            age_arr[a0:hi] = np.nan if cmd.stop else (ts - cmd.based_on_ns) / 1e9
+        k = next_k
 
     ref = reference.evaluate(t_arr)
     trace = Trace(t_s=t_arr, q_rad=q_arr, qd_rad_s=qd_arr, q_ref_rad=ref[:, :, 0],

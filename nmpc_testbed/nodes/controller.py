@@ -8,8 +8,9 @@ On each state packet that is newer than the one held (the paper's buffer):
 1. compensation ``paper``: predict the state forward by its measured age (known from its
    sample time) with the inputs this node sent, assuming they act at once (the
    controller cannot know the forward delay: the paper's design);
-   ``sequence``: the same, but assuming each input reached the plant after the measured
-   forward delay and applied element by element; ``none``: use the state as it is;
+   ``sequence``: predict further, to now + the forward delay the plant reports, with
+   each input acting that long after it was sent, element by element, and plan from
+   there; ``none``: use the state as it is;
 2. solve (MPC or PID) from the predicted state with the reference over the horizon;
 3. send u0 (``paper``, ``none``) or the whole sequence (``sequence``), stamped with the
    state's sample time and the time element 0 is meant for.
@@ -139,25 +140,30 @@ class ControllerCore:
             self.forward_delay.add(t2 - t1)
             self.backward_delay.add(now_ns - t3)
             self.rtt_ns.append((now_ns - t1) - (t3 - t2))
-        x_s = np.column_stack([np.asarray(pkt.q_rad, dtype=float), np.asarray(pkt.qd_rad_s, dtype=float)])
+        x_s = np.column_stack([pkt.q_rad, pkt.qd_rad_s])
         t_now = self._t(now_ns)
         t_sample = self._t(pkt.sample_time_ns)
+        # sequence: plan from the moment the sequence will reach the plant (now plus the
+        # measured forward delay), so element 0 is the one the plant starts with;
+        # paper: the controller does not know the forward delay and plans from now.
         forward_est = self.forward_delay.median_s() if s.compensation == "sequence" else 0.0
+        t_plan = t_now + forward_est
         if s.compensation == "none":
             x_hat = x_s
         else:
-            segments = self.history.segments(t_sample, t_now, forward_est,
+            segments = self.history.segments(t_sample, t_plan, forward_est,
                                              use_sequence=s.compensation == "sequence")
-            x_hat = predict_state(x_s, t_sample, t_now, segments)
-        ref = horizon_reference(self.reference, t_now, self.controller.horizon, self.controller.dt_s)
-        step = self.controller.step(t_now, x_hat, ref, self.memory)
+            x_hat = predict_state(x_s, t_sample, t_plan, segments)
+        ref = horizon_reference(self.reference, t_plan, self.controller.horizon, self.controller.dt_s)
+        step = self.controller.step(t_plan, x_hat, ref, self.memory)
         self.memory = step.memory
         self.status_counts[step.status] = self.status_counts.get(step.status, 0) + 1
         u = step.u_sequence if s.compensation == "sequence" else step.u0[None, :]
         send_ns = max(self.clock_ns(), now_ns)
+        start_ns = now_ns + round(forward_est * 1e9)
         out = self.encoder.control(sample_time_ns=pkt.sample_time_ns, send_time_ns=send_ns,
-                                   start_time_ns=now_ns, step_ns=self._dt_ns, u=u)
-        self.history.record(self._t(send_ns), t_now, s.dt_s, u)
+                                   start_time_ns=start_ns, step_ns=self._dt_ns, u=u)
+        self.history.record(self._t(send_ns), t_plan, s.dt_s, u)
         # Anything sent more than a horizon plus a second before the oldest state we could
         # still be handed cannot matter any more.
         self.history.prune(t_sample - s.horizon * s.dt_s - 1.0)

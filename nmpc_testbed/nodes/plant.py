@@ -54,6 +54,7 @@ class PlantCore:
         self.stopped = True
         self.fault = False
         self.forward_delays_ns: list[int] = []
+        self._holds_until: int | None = None
 
     def on_datagram(self, data: bytes, now_ns: int) -> bool:
         """Take one datagram; True if it is a new valid control (apply it now)."""
@@ -73,16 +74,27 @@ class PlantCore:
             if not self.stopped and pkt is not None:
                 self.watchdog_trips += 1
             self.stopped = True
+            self._holds_until = None
             return Command(_ZERO, True, 0)
         self.stopped = False
+        self._holds_until = self.last_valid_ns + self._watchdog_ns + 1
         if self.settings.compensation == "sequence":
             u, index, valid = select_input(pkt.u, pkt.start_time_ns / 1e9, pkt.step_ns / 1e9, now_ns / 1e9)
             if not valid:
                 u = _ZERO
+            elif pkt.step_ns > 0:
+                self._holds_until = min(self._holds_until, pkt.start_time_ns + (index + 1) * pkt.step_ns)
         else:
             u, index = pkt.u[0], 0
         self.applied_ns = pkt.sample_time_ns
         return Command(np.asarray(u, dtype=float), False, pkt.sample_time_ns, index)
+
+    def holds_until_ns(self) -> int | None:
+        """Until when the last ``command`` stays what it was if no datagram arrives:
+        the watchdog deadline, or the next element of the sequence; None: for good
+        (stopped until a control comes). Lets a simulator skip ticks where nothing
+        changes; it asks ``command`` again at that time."""
+        return self._holds_until
 
     def state_datagram(self, sample_ns: int, send_ns: int, state: JointState) -> bytes:
         status = (STATUS_STOPPED if self.stopped else 0) | (STATUS_ROBOT_FAULT if self.fault else 0)

@@ -11,6 +11,8 @@ from typing import Protocol
 
 import numpy as np
 
+from nmpc_testbed.robot.physics import abs_max
+
 
 @dataclass(frozen=True, slots=True)
 class JointState:
@@ -43,4 +45,4 @@ def speed_command_for_acceleration(qd_rad_s: np.ndarray, u_rad_s2: np.ndarray,
     speedJ(qd + u dt, a = max|u|, t = dt): valid on a real UR and exact on a double
     integrator that scales each joint's acceleration to arrive together.
     """
-    return qd_rad_s + u_rad_s2 * dt_s, float(np.max(np.abs(u_rad_s2)))
+    return qd_rad_s + u_rad_s2 * dt_s, abs_max(u_rad_s2)

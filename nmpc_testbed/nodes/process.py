@@ -1,0 +1,137 @@
+"""The two nodes as processes: sockets, signals, robot, and logs written on the way out.
+
+``serve`` and ``client`` (by hand on a real rig) and the lab runner (in namespaces)
+start exactly these. SIGTERM or SIGINT ends a node cleanly: the plant stops the robot
+first, then each node writes its logs (atomically) into its log folder:
+
+    controller.csv  controller.json      (ControllerCore's log, counters, clock report)
+    plant.csv  plant-applied.csv  plant.json
+"""
+
+from __future__ import annotations
+
+import signal
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from nmpc_testbed import wire
+from nmpc_testbed.experiments.references import motion
+from nmpc_testbed.experiments.runfolder import atomic_write_json, columns_to_csv, atomic_write_bytes
+from nmpc_testbed.nodes.settings import LoopSettings, make_controller
+
+CONTROL_PORT = 47000
+PLANT_PORT = 47001
+# How long after the motion ends the nodes keep running, so the tail is in the logs.
+TAIL_S = 0.5
+
+
+@dataclass(frozen=True)
+class NodeConfig:
+    settings: LoopSettings
+    key: bytes | None
+    bind: tuple[str, int]
+    t0_ns: int  # wall-clock time (CLOCK_REALTIME) the reference motion starts
+    motion: str = "sine"
+    duration_s: float | None = None  # of the motion; None: until signalled
+    log_dir: Path | None = None
+    max_age_s: float = 2.0
+
+    def until_ns(self) -> int | None:
+        if self.duration_s is None:
+            return None
+        return self.t0_ns + round((self.duration_s + TAIL_S) * 1e9)
+
+    def decoder(self) -> wire.Decoder:
+        age = round(self.max_age_s * 1e9)
+        return wire.Decoder(self.key, max_age_ns=age, max_future_ns=age)
+
+
+class _Stop:
+    """Set by SIGTERM/SIGINT; the loops poll it."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self.signal: int | None = None
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, self._handler)
+
+    def _handler(self, signum: int, _frame: Any) -> None:
+        self.requested = True
+        self.signal = signum
+
+    def __call__(self) -> bool:
+        return self.requested
+
+
+def _write_table(path: Path, cols: dict) -> None:
+    atomic_write_bytes(path, columns_to_csv(cols))
+
+
+def run_controller(cfg: NodeConfig) -> dict[str, Any]:
+    from nmpc_testbed.nodes.controller import ControllerCore
+    from nmpc_testbed.nodes.server import bind_udp, serve
+
+    stop = _Stop()
+    controller = make_controller(cfg.settings)
+    core = ControllerCore(cfg.settings, controller, motion(cfg.motion), wire.Encoder(cfg.key),
+                          cfg.decoder(), t0_ns=cfg.t0_ns)
+    sock = bind_udp(*cfg.bind)
+    started = time.time_ns()
+    stats: dict[str, Any] = {}
+    try:
+        stats = serve(core, sock, until_ns=cfg.until_ns(), should_stop=stop)
+    finally:
+        sock.close()
+        report = {
+            "node": "controller", "bind": list(cfg.bind), "started_ns": started,
+            "ended_ns": time.time_ns(), "signal": stop.signal, "settings": cfg.settings.as_dict(),
+            "steps": len(core.log) if core.log else 0, "sent": stats.get("sent"),
+            "send_errors": stats.get("send_errors"), "rejected": core.decoder.counts,
+            "buffer": dict(core.buffer.counts), "controller_status": core.status_counts,
+            "clock": core.clock_report(),
+        }
+        if cfg.log_dir is not None:
+            cfg.log_dir.mkdir(parents=True, exist_ok=True)
+            if core.log is not None:
+                _write_table(cfg.log_dir / "controller.csv", core.log.columns())
+            atomic_write_json(cfg.log_dir / "controller.json", report)
+    return report
+
+
+def run_plant_node(cfg: NodeConfig, server: tuple[str, int], robot_spec: str) -> dict[str, Any]:
+    from nmpc_testbed.nodes.client import PlantLog, run_plant
+    from nmpc_testbed.nodes.plant import PlantCore
+    from nmpc_testbed.nodes.server import bind_udp
+    from nmpc_testbed.robot.connect import open_robot
+
+    stop = _Stop()
+    core = PlantCore(cfg.settings, wire.Encoder(cfg.key), cfg.decoder())
+    log = PlantLog()
+    robot, reconnect = open_robot(robot_spec, watchdog_s=cfg.settings.watchdog_s)
+    sock = bind_udp(*cfg.bind)
+    started = time.time_ns()
+    stats: dict[str, Any] = {}
+    try:
+        stats = run_plant(core, robot, sock, server, until_ns=cfg.until_ns(), should_stop=stop,
+                          log=log, reconnect=reconnect)
+    finally:
+        sock.close()
+        try:
+            robot.close()
+        except Exception as e:  # closing must not hide the logs
+            log.robot_errors.append(f"close: {e}")
+        report = {
+            "node": "plant", "bind": list(cfg.bind), "server": list(server), "robot": robot_spec,
+            "started_ns": started, "ended_ns": time.time_ns(), "signal": stop.signal,
+            "settings": cfg.settings.as_dict(), **stats, "rejected": core.decoder.counts,
+            "buffer": dict(core.buffer.counts), "robot_errors": log.robot_errors[-50:],
+            "robot_error_count": len(log.robot_errors),
+        }
+        if cfg.log_dir is not None:
+            cfg.log_dir.mkdir(parents=True, exist_ok=True)
+            _write_table(cfg.log_dir / "plant.csv", log.columns("ticks"))
+            _write_table(cfg.log_dir / "plant-applied.csv", log.columns("applied"))
+            atomic_write_json(cfg.log_dir / "plant.json", report)
+    return report
