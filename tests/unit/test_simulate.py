@@ -1,0 +1,125 @@
+"""The sim mode: the real nodes and controller against modelled channels."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from nmpc_testbed.experiments import catalog
+from nmpc_testbed.experiments.catalog import EMPTY_PROFILE
+from nmpc_testbed.experiments.references import MultiStep, Sine
+from nmpc_testbed.experiments.runner import score
+from nmpc_testbed.experiments.simulate import simulate
+from nmpc_testbed.nodes.settings import LoopSettings
+from nmpc_testbed.profiles import apply_overrides, parse_profile
+
+
+def profile(**sets):
+    return apply_overrides(EMPTY_PROFILE, {k.replace("__", "."): v for k, v in sets.items()})
+
+
+def rss(result, ref=None):
+    return score(result.trace, ref or Sine()).rss_rad2
+
+
+def test_deterministic_for_a_seed():
+    p = profile(forward__delay_ms=50, forward__jitter_ms=10, forward__loss_pct=10, backward__loss_pct=10)
+    a = simulate(Sine(), p, LoopSettings(), duration_s=5, seed=4)
+    b = simulate(Sine(), p, LoopSettings(), duration_s=5, seed=4)
+    c = simulate(Sine(), p, LoopSettings(), duration_s=5, seed=5)
+    assert np.array_equal(a.trace.q_rad, b.trace.q_rad)
+    assert a.counters == b.counters
+    assert not np.array_equal(a.trace.q_rad, c.trace.q_rad)
+
+
+@pytest.mark.parametrize("compensation, sets", [
+    ("paper", {"forward__delay_ms": 100, "backward__delay_ms": 100}),
+    ("sequence", {"forward__delay_ms": 60, "forward__jitter_ms": 20, "forward__loss_pct": 20,
+                  "backward__delay_ms": 30}),
+    ("none", {"forward__loss_pct": 30, "backward__loss_pct": 30}),
+])
+def test_skipping_idle_ticks_changes_nothing(compensation, sets):
+    p = profile(**sets)
+    s = LoopSettings(compensation=compensation)
+    a = simulate(MultiStep(), p, s, duration_s=8, seed=3)
+    b = simulate(MultiStep(), p, s, duration_s=8, seed=3, skip_idle_ticks=False)
+    assert np.allclose(a.trace.q_rad, b.trace.q_rad, atol=1e-6)
+    assert np.array_equal(a.trace.stopped, b.trace.stopped)
+    assert a.counters == b.counters
+
+
+def test_trace_is_at_the_robot_rate_and_covers_the_run():
+    r = simulate(Sine(), EMPTY_PROFILE, LoopSettings(), duration_s=3)
+    assert r.trace.t_s[0] == 0.0 and r.trace.t_s[-1] == pytest.approx(3.0)
+    assert np.allclose(np.diff(r.trace.t_s), 0.002)
+    assert r.counters["controller_rejected"]["accepted_state"] > 3 / 0.05 * 0.9
+
+
+def test_without_delay_mpc_tracks_the_sine_closely():
+    r = simulate(Sine(), EMPTY_PROFILE, LoopSettings(), duration_s=12)
+    assert rss(r) < 1e-4
+    assert r.status_counts.get("optimal", 0) == sum(r.status_counts.values())
+
+
+def test_paper_compensation_removes_backward_delay_not_forward():
+    s = LoopSettings(compensation="paper")
+    base = rss(simulate(Sine(), EMPTY_PROFILE, s, duration_s=12))
+    backward = rss(simulate(Sine(), profile(backward__delay_ms=300), s, duration_s=12))
+    forward = rss(simulate(Sine(), profile(forward__delay_ms=300), s, duration_s=12))
+    plain = rss(simulate(Sine(), profile(backward__delay_ms=300), LoopSettings(compensation="none"),
+                         duration_s=12))
+    assert backward < 3 * base + 1e-6
+    assert plain > 100 * backward
+    assert forward > 100 * backward
+
+
+def test_sequence_compensation_removes_constant_forward_delay():
+    p = profile(forward__delay_ms=300)
+    paper = rss(simulate(Sine(), p, LoopSettings(compensation="paper"), duration_s=12))
+    seq = rss(simulate(Sine(), p, LoopSettings(compensation="sequence"), duration_s=12))
+    assert seq < paper / 100
+
+
+def test_cut_link_stops_the_robot_within_the_watchdog_and_it_resumes():
+    p = parse_profile({"forward": {"delay_ms": 20}, "backward": {"delay_ms": 20},
+                       "schedule": [{"at_s": 4.0, "forward": {"loss_pct": 100}},
+                                    {"at_s": 7.0, "forward": {"loss_pct": 0}}]}, "cut.toml")
+    s = LoopSettings()
+    r = simulate(Sine(), p, s, duration_s=10)
+    t, stopped = r.trace.t_s, r.trace.stopped
+    first_stop = t[np.argmax(stopped)]
+    # The last control that got through left at about 4.0 s and arrived 20 ms later.
+    assert 4.0 + 0.02 < first_stop <= 4.0 + 0.02 + s.watchdog_s + 0.05
+    assert stopped[(t > first_stop) & (t < 7.0)].all()
+    qd = r.trace.qd_rad_s[:, 0]
+    assert abs(qd[np.searchsorted(t, 6.9)]) < 1e-9  # at rest before the link comes back
+    assert not stopped[t > 7.3].any()  # resumed
+    assert r.counters["watchdog_trips"] == 1
+    assert np.all(np.abs(r.trace.u_rad_s2) <= 4.0)
+
+
+def test_corrupted_packets_are_rejected_by_their_mac():
+    r = simulate(Sine(), profile(forward__corrupt_pct=20, backward__corrupt_pct=20), LoopSettings(),
+                 duration_s=5, seed=1)
+    assert r.counters["plant_rejected"]["bad_mac"] > 0
+    assert r.counters["controller_rejected"]["bad_mac"] > 0
+    corrupted = r.counters["channel_forward"]["corrupted"] + r.counters["channel_backward"]["corrupted"]
+    rejected = sum(v for side in ("plant_rejected", "controller_rejected")
+                   for k, v in r.counters[side].items() if not k.startswith("accepted"))
+    # A flipped bit anywhere is caught (by the MAC, or earlier by the header checks);
+    # at most the last tick's packets are still on their way when the run ends.
+    assert corrupted - 2 <= rejected <= corrupted
+
+
+def test_reordered_states_do_not_trigger_old_controls():
+    r = simulate(Sine(), profile(backward__delay_ms=40, backward__jitter_ms=30), LoopSettings(),
+                 duration_s=5, seed=2)
+    stale = r.counters["controller_buffer"]["stale"]
+    assert stale > 0
+    assert len(r.controller_columns["t_recv_ns"]) == r.counters["controller_buffer"]["accepted"]
+
+
+def test_catalog_case_names_are_unique_per_experiment():
+    for exp in catalog.EXPERIMENTS.values():
+        names = [c.name for c in catalog.cases(exp)]
+        assert len(names) == len(set(names)), exp.name
