@@ -100,6 +100,8 @@ RELEASE_QUANTUM_US = 100.0
 # which is what keeps the p99 error small on a busy machine. Its CPU use is bounded by
 # the packet rate and the kernel's RT throttling; None keeps normal scheduling.
 REALTIME_PRIORITY: int | None = 10
+# A release this much after its time counts as late in health (the delay goal's bound).
+LATE_NS = 500_000
 
 PID_FILE = "userspace.pid"
 SOCKET_FILE = "userspace.sock"
@@ -503,6 +505,7 @@ class UserspaceEngine:
             problems.append(f"NFQUEUE rules missing in namespace {ports.switch_netns!r}")
         if status is not None:
             for key in ("seed", "cpu_pct", "cpu_pct_total", "enobufs", "verdict_errors", "wakeups",
+                        "late_releases", "max_late_ms",
                         "uptime_s", "notes"):
                 out[key] = status.get(key)
             out["backlog"] = {d: status["directions"][d]["counters"]["held"] for d in DIRECTIONS}
@@ -598,6 +601,8 @@ class Consumer:
         self.parser = nq.PacketParser()
         self.enobufs = 0
         self.wakeups = 0
+        self.late_releases = 0  # released more than LATE_NS after their time
+        self.max_late_ns = 0  # beyond LATE_NS
         self.verdict_errors = 0
         self.last_verdict_errno = 0
         self.stopping = False
@@ -805,8 +810,14 @@ class Consumer:
         heap = self.heap
         pop = heapq.heappop
         directions = self.directions
+        # How late the consumer itself is (not counting the lead): what health reports.
+        late_after = time.monotonic_ns() - LATE_NS
         while heap and heap[0][0] <= now:
-            _, _, queue, packet_id, payload = pop(heap)
+            release, _, queue, packet_id, payload = pop(heap)
+            if release < late_after:
+                self.late_releases += 1
+                if late_after - release > self.max_late_ns:
+                    self.max_late_ns = late_after - release
             d = directions[queue]
             d.held -= 1
             d.sent += 1
@@ -891,7 +902,10 @@ class Consumer:
                 "cpu_pct": round(100.0 * window, 2),
                 "cpu_pct_total": (round(100.0 * (cpu - self.cpu_start) / uptime, 2)
                                   if uptime > 0 else 0.0),
-                "uptime_s": round(uptime, 3), "notes": self.notes, "wakeups": self.wakeups}
+                "uptime_s": round(uptime, 3), "notes": self.notes, "wakeups": self.wakeups,
+                "late_releases": self.late_releases,
+                "max_late_ms": round((self.max_late_ns + LATE_NS) / 1e6, 3)
+                if self.late_releases else 0.0}
 
     def reconfigure(self, directions: Mapping[str, Any]) -> None:
         new = {name: impairment_from_json(directions[name]["impairment"]) for name in DIRECTIONS}
