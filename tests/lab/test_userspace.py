@@ -180,7 +180,11 @@ def test_live_change_keeps_queued_packets_and_the_consumer(make_testbed, bench):
     thread = threading.Thread(target=lambda: result.update(run=bench.probe(
         tb, 500, 1500, {"forward": 0.0}, directions=("forward",))))
     thread.start()
-    time.sleep(1.3)  # probes start about 0.3 s after probe() is called
+    engine = engine_by_name("userspace")
+    deadline = time.monotonic() + 30
+    while engine.counters(tb.ports)["forward"]["offered"] < 400:  # 0.8 s of probes
+        assert time.monotonic() < deadline and thread.is_alive(), "probes did not start"
+        time.sleep(0.01)
     got = topo.apply_impairments(tb.name, Impairment(delay_s=0.020), Impairment(delay_s=0.010))
     changed_ns = time.time_ns()
     thread.join()
