@@ -73,6 +73,7 @@ NFGEN_HDR = struct.Struct(">BBH")  # family, version, res_id (queue number)
 NLA_HDR = struct.Struct("=HH")  # len, type
 HEADERS_LEN = NLMSG_HDR.size + NFGEN_HDR.size  # 20
 _U32_BE = struct.Struct(">I")
+_U16_BE = struct.Struct(">H")
 _PACKET_HDR = struct.Struct(">IHB")  # packet_id, hw_protocol, hook
 _TIMESTAMP = struct.Struct(">qq")  # sec, usec (CLOCK_REALTIME)
 _VERDICT = struct.Struct(">II")  # verdict, packet_id
@@ -211,6 +212,7 @@ class QueuedPacket:
     outdev: int = 0
     physindev: int = 0
     physoutdev: int = 0
+    hwaddr: bytes = b""  # the sender's link-layer (source MAC) address
 
 
 def packet_fields(data: bytes | bytearray | memoryview, start: int, end: int
@@ -338,6 +340,7 @@ def parse_packet(data: bytes | bytearray | memoryview, msg: NetlinkMessage) -> Q
     hw_protocol = hook = 0
     payload_offset, payload_len, cap_len, ts_ns = -1, 0, -1, 0
     dev = [0, 0, 0, 0]
+    hwaddr = b""
     off = start + HEADERS_LEN
     while off + NLA_HDR.size <= end:
         alen, atype = NLA_HDR.unpack_from(data, off)
@@ -360,11 +363,74 @@ def parse_packet(data: bytes | bytearray | memoryview, msg: NetlinkMessage) -> Q
             cap_len = _U32_BE.unpack_from(data, value)[0]
         elif NFQA_IFINDEX_INDEV <= atype <= NFQA_IFINDEX_PHYSOUTDEV and vlen >= 4:
             dev[atype - NFQA_IFINDEX_INDEV] = _U32_BE.unpack_from(data, value)[0]
+        elif atype == NFQA_HWADDR and vlen >= 4:
+            # struct nfqnl_msg_packet_hw: be16 hw_addrlen, u16 pad, u8 hw_addr[8]
+            n = min(_U16_BE.unpack_from(data, value)[0], 8, vlen - 4)
+            hwaddr = bytes(data[value + 4:value + 4 + n])
         off += _align(alen)
     if packet_id < 0:
         raise ValueError("packet message without NFQA_PACKET_HDR (no packet id)")
     return QueuedPacket(queue_num, packet_id, hw_protocol, hook, payload_offset, payload_len,
-                        cap_len if cap_len >= 0 else payload_len, ts_ns, *dev)
+                        cap_len if cap_len >= 0 else payload_len, ts_ns, *dev, hwaddr)
+
+
+# --------------------------------------------------------------------------- bridge FDB
+
+NETLINK_ROUTE = 0
+RTM_NEWNEIGH = 28
+RTM_GETNEIGH = 30
+NLM_F_DUMP = 0x300
+NDA_LLADDR = 2
+NUD_PERMANENT = 0x80
+_NDMSG = struct.Struct("=BxxxiHBB")  # family, pad, ifindex, state, flags, type
+
+
+def fdb_dump_request(seq: int) -> bytes:
+    """RTM_GETNEIGH dump of the bridge forwarding database (family AF_BRIDGE)."""
+    body = _NDMSG.pack(socket.AF_BRIDGE, 0, 0, 0, 0)
+    return NLMSG_HDR.pack(NLMSG_HDR.size + len(body), RTM_GETNEIGH,
+                          NLM_F_REQUEST | NLM_F_DUMP, seq, 0) + body
+
+
+def parse_fdb_entry(data: bytes | bytearray | memoryview, msg: NetlinkMessage
+                    ) -> tuple[int, int, bytes] | None:
+    """(ifindex, state, MAC) of one RTM_NEWNEIGH message; None without a MAC."""
+    start = msg.offset + NLMSG_HDR.size
+    end = msg.offset + msg.length
+    if end - start < _NDMSG.size:
+        raise ValueError(f"neighbour message of {msg.length} bytes has no ndmsg")
+    _family, ifindex, state, _flags, _type = _NDMSG.unpack_from(data, start)
+    off = start + _NDMSG.size
+    while off + 4 <= end:
+        alen, atype = NLA_HDR.unpack_from(data, off)
+        if alen < 4 or off + alen > end:
+            raise ValueError(f"neighbour attribute {atype} overruns its message")
+        if atype & 0x3FFF == NDA_LLADDR:
+            return ifindex, state, bytes(data[off + 4:off + alen])
+        off += _align(alen)
+    return None
+
+
+def learned_macs(ifindex: int) -> list[bytes]:
+    """MACs the bridge has learned behind one port (in this thread's namespace)."""
+    macs = []
+    with socket.socket(socket.AF_NETLINK, socket.SOCK_RAW, NETLINK_ROUTE) as s:
+        s.settimeout(2.0)
+        s.send(fdb_dump_request(1))
+        done = False
+        while not done:
+            data = s.recv(1 << 16)
+            for msg in split_messages(data):
+                if msg.msg_type == NLMSG_DONE:
+                    done = True
+                elif msg.msg_type == NLMSG_ERROR:
+                    raise LabError(f"bridge FDB dump failed: {os.strerror(error_code(data, msg))}")
+                elif msg.msg_type == RTM_NEWNEIGH:
+                    entry = parse_fdb_entry(data, msg)
+                    if entry and entry[0] == ifindex and not entry[1] & NUD_PERMANENT \
+                            and len(entry[2]) == 6 and not entry[2][0] & 1:
+                        macs.append(entry[2])
+    return sorted(set(macs))
 
 
 # --------------------------------------------------------------------------- the socket

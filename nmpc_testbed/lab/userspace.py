@@ -29,8 +29,13 @@ What the engine does about netem's settings, and where it differs:
   Here one random bit of the IP packet is flipped, no checksum fixed: the same outcome.
   The Ethernet header is out of reach at the IP hook, so its 14 bytes are never the
   ones hit (netem's draw covers them too).
-- ``duplicate``: refused by ``check`` (NFQUEUE gives one verdict per packet and no way to
-  send a second copy of it); use the netem engine.
+- ``duplicate``: NFQUEUE gives one verdict per packet, so the second copy is sent by the
+  consumer itself at its own release time, as an Ethernet frame on the output port
+  (AF_PACKET): source MAC from the packet (NFQA_HWADDR), destination from a multicast or
+  broadcast IP address, else the one MAC the bridge learned behind that port (its FDB).
+  Where a port has no or several learned MACs (a physical port with a switch behind
+  it) a unicast copy cannot be addressed: it is not sent, and counted as
+  ``duplicates_unsent``.
 - ``path = "ingress"``: refused by ``check``; this engine shapes the egress of a port.
 - GSO: the kernel segments GSO packets before queueing them (no NFQA_CFG_F_GSO), so each
   wire-size packet gets its own fate.
@@ -345,11 +350,6 @@ class UserspaceEngine:
               *, seed: int | None = None) -> None:
         """ProfileError naming the field of a setting this engine cannot honour exactly."""
         for direction, imp in (("forward", forward), ("backward", backward)):
-            if imp.duplicate > 0:
-                raise ProfileError(source, f"{direction}.duplicate_pct",
-                                   f"= {imp.duplicate * 100:g}: the userspace engine cannot "
-                                   "duplicate (NFQUEUE gives one verdict per packet and no "
-                                   "second copy); use --engine netem or set it to 0")
             if imp.path != "egress":
                 raise ProfileError(source, f"{direction}.path",
                                    f"= {imp.path!r}: the userspace engine shapes the egress of "
@@ -550,10 +550,15 @@ class UserspaceEngine:
 class _Direction:
     name: str
     queue: int
+    port: str  # the bridge port its packets leave by
     channel: Channel
     last_arrival_ns: int = 0
     sent: int = 0
     held: int = 0
+    duplicates_unsent: int = 0
+    peer_mac: bytes | None = None  # of the one host behind the port, for duplicates
+    peer_lookup_after: float = 0.0
+    inject: socket.socket | None = None
 
 
 class Consumer:
@@ -590,7 +595,7 @@ class Consumer:
             d = config["directions"][name]
             imp = impairment_from_json(d["impairment"])
             ch = Channel(imp, seed=d["seed"], default_limit=d["limit_packets"])
-            self.directions[d["queue"]] = _Direction(name, d["queue"], ch)
+            self.directions[d["queue"]] = _Direction(name, d["queue"], d["port"], ch)
             self.limits[d["queue"]] = d["limit_packets"]
         self.bit_rng = random.Random(f"corrupt-bits:{self.seed}")
         self.heap: list[tuple[int, int, int, int, bytes | None]] = []
@@ -758,7 +763,7 @@ class Consumer:
                 raise
             length, msg_type = header(buf, 0)
             if msg_type == packet_type and length == n:  # the usual: one packet
-                self._packet(fields(buf, 0, n), buf, mono())
+                self._packet(fields(buf, 0, n), buf, mono(), 0, n)
             else:
                 self._handle(buf, n, mono())
         self._flush()
@@ -766,19 +771,21 @@ class Consumer:
     def _handle(self, buf, n: int, recv_ns: int) -> None:
         length, msg_type = _NLMSG_LEN_TYPE.unpack_from(buf, 0)
         if msg_type == nq.MSG_TYPE_PACKET and length == n:  # the usual: one packet
-            self._packet(self.parser.fields(buf, 0, n), buf, recv_ns)
+            self._packet(self.parser.fields(buf, 0, n), buf, recv_ns, 0, n)
             return
         for msg in nq.split_messages(buf, n):
             if msg.msg_type == nq.MSG_TYPE_PACKET:
-                self._packet(self.parser.fields(buf, msg.offset, msg.offset + msg.length),
-                             buf, recv_ns)
+                end = msg.offset + msg.length
+                self._packet(self.parser.fields(buf, msg.offset, end), buf, recv_ns,
+                             msg.offset, end)
             elif msg.msg_type == nq.NLMSG_ERROR:
                 code = nq.error_code(buf, msg)
                 if code:
                     self.verdict_errors += 1
                     self.last_verdict_errno = code
 
-    def _packet(self, fields: tuple[int, int, int, int, int, int], buf, recv_ns: int) -> None:
+    def _packet(self, fields: tuple[int, int, int, int, int, int], buf, recv_ns: int,
+                start: int, end: int) -> None:
         queue, packet_id, ts_ns, payload_offset, payload_len, original_len = fields
         d = self.directions.get(queue)
         if d is None:  # a queue we did not ask for: not ours to pass
@@ -794,17 +801,70 @@ class Consumer:
         if not deliveries:
             self._verdict(queue, packet_id, nq.NF_DROP)
             return
-        delivery = deliveries[0]
+        if len(deliveries) > 1:
+            # Duplicated: the kernel's verdict releases one copy, the other is sent on
+            # the output port ourselves (Channel lists the extra copy first).
+            self._hold_copy(d, deliveries[0], buf, start, end)
+        delivery = deliveries[-1]
         payload = None
         if delivery.corrupted and payload_len > 0:
-            data = bytearray(buf[payload_offset:payload_offset + payload_len])
-            bit = self.bit_rng.randrange(len(data) * 8)
-            data[bit >> 3] ^= 1 << (bit & 7)
-            payload = bytes(data)
+            payload = self._flip_a_bit(buf[payload_offset:payload_offset + payload_len])
         self.tick += 1
         d.held += 1
         heapq.heappush(self.heap, (int(delivery.release_s * 1e9), self.tick, queue,
                                    packet_id, payload))
+
+    def _flip_a_bit(self, data) -> bytes:
+        data = bytearray(data)
+        bit = self.bit_rng.randrange(len(data) * 8)
+        data[bit >> 3] ^= 1 << (bit & 7)
+        return bytes(data)
+
+    def _hold_copy(self, d: _Direction, delivery, buf, start: int, end: int) -> None:
+        """Queue the second copy of a duplicated packet as a whole Ethernet frame."""
+        p = nq.parse_packet(buf, nq.NetlinkMessage(nq.MSG_TYPE_PACKET, 0, 0, start, end - start))
+        data = buf[p.payload_offset:p.payload_offset + p.payload_len] if p.payload_len else b""
+        dst = self._destination_mac(d, data) if len(data) == p.original_len else None
+        if dst is None or len(p.hwaddr) != 6:
+            d.duplicates_unsent += 1
+            return
+        payload = self._flip_a_bit(data) if delivery.corrupted else bytes(data)
+        frame = dst + p.hwaddr + struct.pack(">H", p.hw_protocol) + payload
+        self.tick += 1
+        d.held += 1
+        heapq.heappush(self.heap, (int(delivery.release_s * 1e9), self.tick, d.queue, -1, frame))
+
+    def _destination_mac(self, d: _Direction, ip_packet) -> bytes | None:
+        """The frame's destination: from a multicast/broadcast IP address, else the one
+        MAC the bridge learned behind the output port (None when it knows none or many)."""
+        version = ip_packet[0] >> 4 if ip_packet else 0
+        if version == 4 and len(ip_packet) >= 20:
+            dst = bytes(ip_packet[16:20])
+            if dst == b"\xff\xff\xff\xff":
+                return b"\xff" * 6
+            if dst[0] >> 4 == 0xE:
+                return b"\x01\x00\x5e" + bytes([dst[1] & 0x7F]) + dst[2:4]
+        elif version == 6 and len(ip_packet) >= 40 and ip_packet[24] == 0xFF:
+            return b"\x33\x33" + bytes(ip_packet[36:40])
+        now = time.monotonic()
+        if d.peer_mac is None and now >= d.peer_lookup_after:
+            d.peer_lookup_after = now + 1.0
+            try:
+                macs = nq.learned_macs(socket.if_nametoindex(d.port))
+            except (OSError, LabError):
+                macs = []
+            d.peer_mac = macs[0] if len(macs) == 1 else None
+        return d.peer_mac
+
+    def _inject(self, d: _Direction, frame: bytes) -> None:
+        if d.inject is None:
+            d.inject = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, 0)
+            d.inject.bind((d.port, 0))
+        try:
+            d.inject.send(frame)
+        except OSError:
+            d.duplicates_unsent += 1
+            d.sent -= 1
 
     def _release(self, now: int) -> None:
         heap = self.heap
@@ -823,6 +883,8 @@ class Consumer:
             d.sent += 1
             if payload is None:
                 self._verdict(queue, packet_id, nq.NF_ACCEPT)
+            elif packet_id < 0:
+                self._inject(d, payload)
             else:
                 self._verdict_bytes(nq.verdict(queue, packet_id, nq.NF_ACCEPT, payload))
         self._flush()
@@ -888,6 +950,7 @@ class Consumer:
             k = kernel.get(d.queue, {"bound": False, "total": 0, "queue_dropped": 0,
                                      "user_dropped": 0})
             counters = {**d.channel.counters(), "sent": d.sent, "held": d.held,
+                        "duplicates_unsent": d.duplicates_unsent,
                         "overruns": int(k["queue_dropped"]) + int(k["user_dropped"])}
             directions[d.name] = {"queue": d.queue, "counters": counters, "kernel": k,
                                   "impairment": impairment_to_json(d.channel.impairment),

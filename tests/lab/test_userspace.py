@@ -170,6 +170,23 @@ def test_corrupted_packets_fail_their_checksum_at_the_receiver(make_testbed, ben
     assert refused >= 150, f"the receiver's counters do not show the bad packets: {table}"
 
 
+def test_duplicates_arrive_twice_each_with_its_own_delay(make_testbed, bench):
+    table = {"forward": {"delay_ms": 20, "duplicate_pct": 50}, "backward": {"delay_ms": 20}}
+    tb = make_testbed(table)
+    # One packet the other way first, so the bridge has learned the plant's MAC (as any
+    # real exchange does: ARP alone teaches it).
+    bench.probe(tb, 100, 5, {"backward": 0.02}, directions=("backward",))
+    r = bench.probe(tb, 500, 2000, {"forward": 0.020}, directions=("forward",)).results
+    fwd = r["forward"]
+    counters = engine_by_name("userspace").counters(tb.ports)["forward"]
+    assert fwd.received == fwd.sent, f"a duplicated channel without loss lost packets: {fwd.summary()}"
+    assert counters["duplicates_unsent"] == 0, counters
+    assert fwd.duplicates == counters["duplicated"], (fwd.summary(), counters)
+    _assert_loss_like = abs(fwd.duplicates / fwd.sent - 0.5) <= 3 * math.sqrt(0.25 / fwd.sent)
+    assert _assert_loss_like, f"duplicate rate {fwd.duplicates / fwd.sent:.3f}, asked 0.5"
+    _assert_delayed(fwd, 20, str(table))
+
+
 # --------------------------------------------------------------------------- live change
 
 

@@ -194,3 +194,19 @@ def test_memo_and_walk_agree_on_any_layout(packet_id, queue, payload, ts, mark, 
     assert walked[5] == (cap_len if cap_len is not None else len(payload))
     for _ in range(2):  # learn, then use the memo
         assert parser.fields(data, 0, len(data)) == walked
+
+
+# --------------------------------------------------------------------------- bridge FDB
+
+
+def test_fdb_dump_request_and_entries():
+    req = nq.fdb_dump_request(5)
+    assert req == nlmsghdr(28, 30, 0x1 | 0x300, 5) + struct.pack("=BxxxiHBB", 7, 0, 0, 0, 0)
+    mac = bytes.fromhex("02aabbccddee")
+    body = struct.pack("=BxxxiHBB", 7, 4, 0x02, 0x04, 0) + nla(2, mac) + nla(9, b"\0" * 4)
+    data = nlmsghdr(16 + len(body), 28, 0x2) + body
+    (msg,) = nq.split_messages(data)
+    assert nq.parse_fdb_entry(data, msg) == (4, 0x02, mac)
+    bare = nlmsghdr(28, 28, 0) + struct.pack("=BxxxiHBB", 7, 4, 0x80, 0, 0)
+    (msg,) = nq.split_messages(bare)
+    assert nq.parse_fdb_entry(bare, msg) is None

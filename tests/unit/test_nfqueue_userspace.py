@@ -31,7 +31,6 @@ def test_it_is_a_shaping_engine():
 
 @pytest.mark.parametrize("direction", ["forward", "backward"])
 @pytest.mark.parametrize("table,field", [
-    ({"duplicate_pct": 1}, "duplicate_pct"),
     ({"path": "ingress", "delay_ms": 5}, "path"),
 ])
 def test_check_refuses_what_it_cannot_honour_naming_the_field(direction, table, field):
@@ -48,7 +47,7 @@ def test_check_accepts_everything_else_netem_has():
         "forward": {"delay_ms": 50, "jitter_ms": 5, "distribution": "pareto",
                     "delay_correlation_pct": 20, "loss": {"model": "gemodel", "p_pct": 1},
                     "reorder_pct": 10, "reorder_gap": 3, "corrupt_pct": 1, "rate_mbit": 10,
-                    "limit_packets": 5000},
+                    "limit_packets": 5000, "duplicate_pct": 2},
         "backward": {"delay_ms": 200, "loss": {"model": "state", "p13_pct": 2}},
     }, "<test>")
     engine = us.UserspaceEngine()
