@@ -29,7 +29,7 @@ import heapq
 import math
 import random
 from dataclasses import dataclass
-from functools import lru_cache
+from functools import cache
 
 from nmpc_testbed.profiles import GilbertElliottLoss, Impairment, MarkovLoss, RandomLoss
 
@@ -46,7 +46,7 @@ class Delivery:
     corrupted: bool = False
 
 
-@lru_cache(maxsize=None)
+@cache
 def distribution_table(name: str) -> tuple[int, ...]:
     """netem's delay table for a distribution: quantiles of a zero-mean unit shape.
 

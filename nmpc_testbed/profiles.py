@@ -411,9 +411,8 @@ def _parse_traffic(t: _Table) -> Traffic:
     t.finish()
     if tr.source == tr.destination:
         raise t.error("to", f"= {tr.destination!r} is also the source")
-    if kind.startswith("udp"):
-        if (rate_pps is None) == (rate_mbit is None):
-            raise t.error("rate_pps", f"{kind} needs exactly one of rate_pps or rate_mbit")
+    if kind.startswith("udp") and (rate_pps is None) == (rate_mbit is None):
+        raise t.error("rate_pps", f"{kind} needs exactly one of rate_pps or rate_mbit")
     if kind == "udp-onoff" and (on_ms is None or off_ms is None):
         raise t.error("on_ms" if on_ms is None else "off_ms", "udp-onoff needs on_ms and off_ms")
     if kind != "udp-onoff" and (on_ms is not None or off_ms is not None):

@@ -16,7 +16,6 @@ from nmpc_testbed import __version__
 from nmpc_testbed.cli.common import Exit, fail, print_json  # noqa: F401  (the commands' toolbox)
 from nmpc_testbed.errors import TestbedError
 
-
 app = typer.Typer(
     name="nmpc-testbed",
     help="Networked MPC testbed: impair a Linux bridge per direction and close a UR5e "

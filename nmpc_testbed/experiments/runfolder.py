@@ -14,6 +14,7 @@ interrupted run still gets every file, with status "partial" in meta.json.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
@@ -40,10 +41,8 @@ def atomic_write_bytes(path: Path, data: bytes) -> None:
             os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
-        try:
+        with contextlib.suppress(FileNotFoundError):
             os.unlink(tmp)
-        except FileNotFoundError:
-            pass
         raise
 
 
@@ -96,10 +95,8 @@ def environment() -> dict[str, Any]:
 
     versions = {"nmpc-testbed": __version__, "python": sys.version.split()[0]}
     for pkg in ("numpy", "scipy", "osqp", "daqp", "ur_rtde", "pyroute2"):
-        try:
+        with contextlib.suppress(md.PackageNotFoundError):
             versions[pkg] = md.version(pkg)
-        except md.PackageNotFoundError:
-            pass
     return {"versions": versions, "kernel": platform.release(), "machine": platform.machine(),
             "host": platform.node()}
 

@@ -10,6 +10,7 @@ connection) mark the state packets faulty and are retried; the loop never dies o
 
 from __future__ import annotations
 
+import contextlib
 import select
 import socket
 import time
@@ -67,14 +68,13 @@ APPLIED_COLUMNS = ("t_ns", "based_on_ns", "send_time_ns")
 
 def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[str, int], *,
               until_ns: int | None = None, should_stop: Callable[[], bool] = lambda: False,
-              clock_ns: Callable[[], int] = time.time_ns, log: PlantLog | None = None,
-              reconnect: Callable[[], None] | None = None) -> dict:
+              clock_ns: Callable[[], int] = time.time_ns, log: PlantLog | None = None) -> dict:
     """Run the plant loop until ``until_ns`` or ``should_stop()``. The robot is stopped
-    when the loop ends, however it ends."""
+    when the loop ends, however it ends. A robot error marks the node faulty (state
+    packets say so) until a read succeeds again: the adapter reconnects by itself."""
     s = core.settings
     period_ns = round(s.robot_period_s * 1e9)
     every = s.ticks_per_state
-    stop_accel = s.stop_accel_rad_s2
     poller = select.poll()
     poller.register(sock, select.POLLIN)
     state: JointState | None = None
@@ -83,7 +83,6 @@ def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[
     late_ticks = 0
     sent = send_errors = 0
     next_tick = time.monotonic_ns()
-    last_reconnect = 0
 
     def apply(cmd: Command, now_ns: int) -> None:
         nonlocal was_stopped
@@ -128,17 +127,11 @@ def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[
                 break
             if time.monotonic_ns() - next_tick > period_ns:
                 late_ticks += 1
-            if core.fault and reconnect is not None and now - last_reconnect > 500_000_000:
-                last_reconnect = now
-                try:
-                    reconnect()
-                    core.fault = False
-                    was_stopped = None
-                except RobotError as e:
-                    if log is not None:
-                        log.robot_errors.append(f"{now}: reconnect: {e}")
             try:
                 state = robot.read_state()
+                if core.fault:
+                    core.fault = False
+                    was_stopped = None  # the adapter stopped the robot when it came back
             except RobotError as e:
                 core.fault = True
                 if log is not None:
@@ -160,9 +153,7 @@ def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[
                 # Far behind (the host stalled): skip ahead instead of bursting.
                 next_tick = time.monotonic_ns() + period_ns
     finally:
-        try:
+        with contextlib.suppress(RobotError):
             robot.stop()
-        except RobotError:
-            pass
     return {"ticks": k, "late_ticks": late_ticks, "state_sent": sent, "send_errors": send_errors,
             "watchdog_trips": core.watchdog_trips}

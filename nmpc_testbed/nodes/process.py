@@ -18,7 +18,7 @@ from typing import Any
 
 from nmpc_testbed import wire
 from nmpc_testbed.experiments.references import motion
-from nmpc_testbed.experiments.runfolder import atomic_write_json, columns_to_csv, atomic_write_bytes
+from nmpc_testbed.experiments.runfolder import atomic_write_bytes, atomic_write_json, columns_to_csv
 from nmpc_testbed.nodes.settings import LoopSettings, make_controller
 
 CONTROL_PORT = 47000
@@ -109,13 +109,13 @@ def run_plant_node(cfg: NodeConfig, server: tuple[str, int], robot_spec: str) ->
     stop = _Stop()
     core = PlantCore(cfg.settings, wire.Encoder(cfg.key), cfg.decoder())
     log = PlantLog()
-    robot, reconnect = open_robot(robot_spec, watchdog_s=cfg.settings.watchdog_s)
+    robot = open_robot(robot_spec, watchdog_s=cfg.settings.watchdog_s)
     sock = bind_udp(*cfg.bind)
     started = time.time_ns()
     stats: dict[str, Any] = {}
     try:
         stats = run_plant(core, robot, sock, server, until_ns=cfg.until_ns(), should_stop=stop,
-                          log=log, reconnect=reconnect)
+                          log=log)
     finally:
         sock.close()
         try:

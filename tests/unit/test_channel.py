@@ -66,7 +66,7 @@ def test_jitter_uniform_bounds_and_reordering():
     assert delays.min() >= 0.09 - 1e-12 and delays.max() < 0.11
     assert delays.std() == pytest.approx(0.01 / math.sqrt(3), rel=0.1)
     releases = [r for *_, r, _ in out]
-    assert any(b < a for a, b in zip(releases, releases[1:]))  # jitter reorders
+    assert any(b < a for a, b in zip(releases, releases[1:], strict=False))  # jitter reorders
 
 
 def test_rate_keeps_order_and_adds_serialisation():

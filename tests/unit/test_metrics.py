@@ -5,7 +5,14 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nmpc_testbed.experiments.metrics import Trace, compute_metrics, ise, phase_lag_s, rss, step_responses
+from nmpc_testbed.experiments.metrics import (
+    Trace,
+    compute_metrics,
+    ise,
+    phase_lag_s,
+    rss,
+    step_responses,
+)
 from nmpc_testbed.experiments.references import MultiStep, Sine
 
 
