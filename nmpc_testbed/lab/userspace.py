@@ -36,7 +36,8 @@ What the engine does about netem's settings, and where it differs:
   Where a port has no or several learned MACs (a physical port with a switch behind
   it) a unicast copy cannot be addressed: it is not sent, and counted as
   ``duplicates_unsent``.
-- ``path = "ingress"``: refused by ``check``; this engine shapes the egress of a port.
+- ``path = "ingress"`` (the paper's incoming path, IFB for netem): the direction's rule
+  matches the port its packets enter by (the sender's) instead of the one they leave by.
 - GSO: the kernel segments GSO packets before queueing them (no NFQA_CFG_F_GSO), so each
   wire-size packet gets its own fate.
 - Non-IP frames (ARP) are not queued and pass unimpaired.
@@ -199,35 +200,47 @@ def _in_netns(netns: str, argv: list[str], input_text: str | None = None,
     return done
 
 
-def rule_specs(ports: Ports) -> list[str]:
+EGRESS = {"forward": "egress", "backward": "egress"}
+
+
+def rule_specs(ports: Ports, paths: Mapping[str, str] = EGRESS) -> list[str]:
     """The rules of the engine's chain, in iptables syntax (the same for IPv4 and IPv6).
 
-    Match on the port a packet leaves by, so every packet toward the plant is the
-    forward channel whichever port it came in by. No --queue-bypass: fail closed.
+    ``egress`` (netem's place): match the port a packet leaves by, so every packet
+    toward the plant is the forward channel whichever port it came in by. ``ingress``
+    (the paper's incoming path): match the port it entered by, the sender's, so every
+    packet from the controller is the forward channel wherever it goes. A packet cannot
+    enter and leave by one port, so no packet matches two rules. No --queue-bypass:
+    fail closed.
     """
     out = []
-    for direction, port in (("forward", ports.forward_port), ("backward", ports.backward_port)):
-        out.append(f"-A {CHAIN} -m physdev --physdev-out {port} --physdev-is-bridged "
+    for direction in DIRECTIONS:
+        if paths[direction] == "ingress":
+            match = f"--physdev-in {ports.ingress_port(direction)}"
+        else:
+            match = f"--physdev-out {ports.egress_port(direction)}"
+        out.append(f"-A {CHAIN} -m physdev {match} --physdev-is-bridged "
                    f"-j NFQUEUE --queue-num {QUEUES[direction]}")
     return out
 
 
-def _restore_script(ports: Ports) -> str:
-    # Declaring the chain in --noflush mode empties it, so re-applying replaces the rules.
-    return "\n".join(["*filter", f":{CHAIN} - [0:0]", *rule_specs(ports), "COMMIT", ""])
+def _restore_script(ports: Ports, paths: Mapping[str, str] = EGRESS) -> str:
+    # Declaring the chain in --noflush mode empties it, so re-applying replaces the rules
+    # in one transaction: a change of path never leaves a packet unqueued.
+    return "\n".join(["*filter", f":{CHAIN} - [0:0]", *rule_specs(ports, paths), "COMMIT", ""])
 
 
-def install_rules(ports: Ports) -> None:
+def install_rules(ports: Ports, paths: Mapping[str, str] = EGRESS) -> None:
     for tool in IPTABLES:
         _in_netns(ports.switch_netns, [f"{tool}-restore", "--noflush"],
-                  input_text=_restore_script(ports))
+                  input_text=_restore_script(ports, paths))
         jump = _in_netns(ports.switch_netns, [tool, "-w", "-C", "FORWARD", "-j", CHAIN],
                          check=False)
         if jump.returncode != 0:
             _in_netns(ports.switch_netns, [tool, "-w", "-I", "FORWARD", "1", "-j", CHAIN])
 
 
-def rules_present(ports: Ports) -> bool:
+def rules_present(ports: Ports, paths: Mapping[str, str] = EGRESS) -> bool:
     """Are the jump and both queue rules there, for IPv4 and IPv6?"""
     if not _netns_path(ports.switch_netns).exists():
         return False
@@ -236,7 +249,7 @@ def rules_present(ports: Ports) -> bool:
         lines = set(done.stdout.splitlines())
         if done.returncode != 0 or f"-A FORWARD -j {CHAIN}" not in lines:
             return False
-        if not set(rule_specs(ports)) <= lines:
+        if not set(rule_specs(ports, paths)) <= lines:
             return False
     return True
 
@@ -349,11 +362,12 @@ class UserspaceEngine:
     def check(self, forward: Impairment, backward: Impairment, source: str,
               *, seed: int | None = None) -> None:
         """ProfileError naming the field of a setting this engine cannot honour exactly."""
+        # Everything netem has is honoured (see the module docstring for how); what is
+        # left to refuse is what no engine could do, which the profile parser refuses.
         for direction, imp in (("forward", forward), ("backward", backward)):
-            if imp.path != "egress":
+            if imp.path not in ("egress", "ingress"):
                 raise ProfileError(source, f"{direction}.path",
-                                   f"= {imp.path!r}: the userspace engine shapes the egress of "
-                                   "a bridge port only; use --engine netem for ingress (IFB)")
+                                   f"= {imp.path!r} (allowed: egress, ingress)")
 
     # -- what it would do, and doing it ----------------------------------------------
 
@@ -372,6 +386,7 @@ class UserspaceEngine:
             }
         return {"testbed": ports.testbed, "switch_netns": ports.switch_netns,
                 "bridge": ports.bridge, "seed": seed, "directions": directions,
+                "paths": {"forward": forward.path, "backward": backward.path},
                 "release_lead_us": self.release_lead_us,
                 "release_quantum_us": self.release_quantum_us,
                 "realtime_priority": self.realtime_priority}
@@ -382,8 +397,9 @@ class UserspaceEngine:
         seed_text = "random, recorded at apply" if seed is None else None
         lines = [f"netns {ports.switch_netns}: {tool} -I FORWARD 1 -j {CHAIN}"
                  for tool in IPTABLES]
+        paths = {"forward": forward.path, "backward": backward.path}
         lines += [f"netns {ports.switch_netns}: {tool} {spec}" for tool in IPTABLES
-                  for spec in rule_specs(ports)]
+                  for spec in rule_specs(ports, paths)]
         lines.append(f"netns {ports.switch_netns}: consumer `{sys.executable} -m "
                      f"{_CONSUMER_MODULE} --netns {ports.switch_netns} --state-dir "
                      f"{ports.state_dir}` (pid in {ports.state_dir / PID_FILE}, control "
@@ -419,7 +435,7 @@ class UserspaceEngine:
                 seed = secrets.randbits(32)
             config = self._config(ports, forward, backward, seed)
             self._start_consumer(ports, config)
-        install_rules(ports)
+        install_rules(ports, config["paths"])
 
     def _start_consumer(self, ports: Ports, config: dict[str, Any]) -> None:
         state_dir = Path(ports.state_dir)
@@ -499,7 +515,11 @@ class UserspaceEngine:
             except LabError as e:
                 problems.append(f"consumer not answering: {e}")
         out["answering"] = status is not None
-        rules = rules_present(ports)
+        try:
+            paths = json.loads((state_dir / CONFIG_FILE).read_text())["paths"]
+        except (OSError, ValueError, KeyError):
+            paths = EGRESS
+        rules = rules_present(ports, paths)
         out["rules"] = rules
         if not rules:
             problems.append(f"NFQUEUE rules missing in namespace {ports.switch_netns!r}")

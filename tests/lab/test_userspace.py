@@ -127,6 +127,18 @@ def test_each_direction_gets_its_own_delay_and_loss(make_testbed, bench):
     assert status["matches_request"], status.get("differences")
 
 
+def test_ingress_path_queues_by_the_port_packets_enter_by(make_testbed, bench):
+    table = {"forward": {"delay_ms": 30, "path": "ingress"}, "backward": {"delay_ms": 10}}
+    tb = make_testbed(table)
+    rules = _ruleset(tb.switch_netns)
+    assert f"--physdev-in {tb.controller.port} " in rules, rules
+    assert f"--physdev-out {tb.controller.port} " in rules, rules
+    run = bench.probe(tb, 500, 1000, {"forward": 0.030, "backward": 0.010})
+    _assert_delayed(run.results["forward"], 30, str(table))
+    _assert_delayed(run.results["backward"], 10, str(table))
+    assert engine_by_name("userspace").health(tb.ports)["rules"]
+
+
 def test_a_seed_repeats_the_loss_pattern(make_testbed, bench):
     table = {"seed": 99, "forward": {"delay_ms": 5, "loss_pct": 30}}
     lost = []

@@ -29,26 +29,20 @@ def test_it_is_a_shaping_engine():
     assert us.UserspaceEngine.name == "userspace"
 
 
-@pytest.mark.parametrize("direction", ["forward", "backward"])
-@pytest.mark.parametrize("table,field", [
-    ({"path": "ingress", "delay_ms": 5}, "path"),
-])
-def test_check_refuses_what_it_cannot_honour_naming_the_field(direction, table, field):
-    profile = parse_profile({direction: table}, "profiles/x.toml")
+def test_check_refuses_a_path_it_does_not_know_naming_the_field():
     with pytest.raises(ProfileError) as e:
-        us.UserspaceEngine().check(profile.forward, profile.backward, profile.source)
-    assert e.value.source == "profiles/x.toml"
-    assert e.value.field == f"{direction}.{field}"
-    assert "userspace engine" in str(e.value)
+        us.UserspaceEngine().check(Impairment(), Impairment(path="sideways"), "profiles/x.toml")
+    assert (e.value.source, e.value.field) == ("profiles/x.toml", "backward.path")
 
 
-def test_check_accepts_everything_else_netem_has():
+def test_check_accepts_everything_netem_has():
     profile = parse_profile({
         "forward": {"delay_ms": 50, "jitter_ms": 5, "distribution": "pareto",
                     "delay_correlation_pct": 20, "loss": {"model": "gemodel", "p_pct": 1},
                     "reorder_pct": 10, "reorder_gap": 3, "corrupt_pct": 1, "rate_mbit": 10,
                     "limit_packets": 5000, "duplicate_pct": 2},
-        "backward": {"delay_ms": 200, "loss": {"model": "state", "p13_pct": 2}},
+        "backward": {"delay_ms": 200, "loss": {"model": "state", "p13_pct": 2},
+                     "path": "ingress"},
     }, "<test>")
     engine = us.UserspaceEngine()
     engine.check(profile.forward, profile.backward, profile.source)
@@ -57,13 +51,12 @@ def test_check_accepts_everything_else_netem_has():
     assert any("seed 15" in x and x.startswith("backward: queue 2") for x in lines)
 
 
-def test_every_shipped_profile_fits_or_is_refused_by_name():
-    for path in sorted(Path("profiles").glob("*.toml")):
+def test_every_shipped_profile_fits():
+    paths = sorted(Path(__file__).resolve().parents[2].glob("profiles/*.toml"))
+    assert paths
+    for path in paths:
         p = load_profile(path)
-        try:
-            us.UserspaceEngine().check(p.forward, p.backward, p.source)
-        except ProfileError as e:
-            assert e.source == str(path) and e.field.split(".")[0] in ("forward", "backward")
+        us.UserspaceEngine().check(p.forward, p.backward, p.source)
 
 
 def test_rules_queue_by_the_port_a_packet_leaves_by_and_never_bypass():
@@ -75,6 +68,10 @@ def test_rules_queue_by_the_port_a_packet_leaves_by_and_never_bypass():
         "-j NFQUEUE --queue-num 2",
     ]
     assert not any("bypass" in s for s in specs)
+    ingress = us.rule_specs(PORTS, {"forward": "ingress", "backward": "egress"})
+    assert ingress[0] == (f"-A {us.CHAIN} -m physdev --physdev-in nt-ctl --physdev-is-bridged "
+                          "-j NFQUEUE --queue-num 1")
+    assert ingress[1] == specs[1]
     script = us._restore_script(PORTS)
     assert script.startswith("*filter\n:NMPC-USERSPACE - [0:0]\n") and script.endswith("COMMIT\n")
 
