@@ -2,8 +2,73 @@
 
 from __future__ import annotations
 
+import ipaddress
+from pathlib import Path
+from typing import Annotated
+
 import typer
 
 
+def _parse_q0(text: str | None) -> tuple[float, ...]:
+    if text is None:
+        return (0.0,) * 6
+    try:
+        values = tuple(float(v) for v in text.split(","))
+    except ValueError:
+        values = ()
+    if len(values) != 6:
+        raise typer.BadParameter(f"{text!r}: expected 6 comma-separated joint angles in rad, "
+                                 "e.g. 0,-1.57,0,-1.57,0,0", param_hint="--q0")
+    # Same range as the joints (robot/physics.py): +-2 pi.
+    if any(not abs(v) <= 6.283185307179586 for v in values):
+        raise typer.BadParameter(f"{text!r}: each angle must be within -6.283..6.283 rad",
+                                 param_hint="--q0")
+    return values
+
+
 def register(app: typer.Typer) -> None:
-    pass
+    @app.command("mock-robot")
+    def mock_robot(
+        address: Annotated[str, typer.Option(
+            "--address", help="IP address to listen on (RTDE 30004, dashboard 29999, script "
+            "30003): a 127.0.0.x alias or the plant namespace's address. One mock per "
+            "address.")],
+        trace: Annotated[Path | None, typer.Option(
+            "--trace", help="CSV of the true joint state at every tick.")] = None,
+        stats: Annotated[Path | None, typer.Option(
+            "--stats", help="JSON tick statistics, written at exit and on SIGUSR1.")] = None,
+        q0: Annotated[str | None, typer.Option(
+            "--q0", help="Initial joint angles in rad, 6 comma-separated.")] = None,
+        controller_version: Annotated[str, typer.Option(
+            "--controller-version", help="PolyScope version reported on RTDE and the "
+            "dashboard (5.4 or later).")] = "5.11.6.108949",
+        rt_priority: Annotated[int | None, typer.Option(
+            "--rt-priority", min=0, max=99, help="SCHED_FIFO priority for the tick loop "
+            "(needs root or CAP_SYS_NICE; 0 = normal scheduling). Default: 10 if "
+            "permitted, else normal, silently.")] = None,
+        duration: Annotated[float | None, typer.Option(
+            "--duration", min=0.0, help="Stop after this many seconds (default: run until "
+            "SIGTERM/SIGINT).")] = None,
+    ) -> None:
+        """Run the URSim-free UR5e mock controller that the unmodified ur-rtde talks to."""
+        from nmpc_testbed.robot.urmock.controller import ControllerVersion
+        from nmpc_testbed.robot.urmock.server import MockConfig, serve
+
+        try:
+            ipaddress.ip_address(address)
+        except ValueError:
+            raise typer.BadParameter(f"{address!r} is not an IP address",
+                                     param_hint="--address") from None
+        try:
+            version = ControllerVersion.parse(controller_version)
+        except ValueError as e:
+            raise typer.BadParameter(str(e), param_hint="--controller-version") from None
+        config = MockConfig(address=address, q0_rad=_parse_q0(q0), trace_path=trace,
+                            stats_path=stats, version=version, rt_priority=rt_priority)
+        report = serve(config, duration_s=duration)
+        t = report.ticks
+        typer.echo(f"urmock {address}: {t.ticks} ticks in {report.wall_time_s:.1f} s, interval "
+                   f"median {t.interval_median_ms:.3f} p99 {t.interval_p99_ms:.3f} "
+                   f"p99.9 {t.interval_p999_ms:.3f} max {t.interval_max_ms:.3f} ms, "
+                   f"late {t.late_ticks}, missed {t.missed_ticks}, clock gaps {t.clock_gaps}",
+                   err=True)
