@@ -13,66 +13,138 @@ EXPERIMENT_HELP = ("horizon (Fig. 4), multistep (Fig. 5), sine (Fig. 6), delay (
                    "split (Fig. 8), loss (Fig. 9), delay-loss (Fig. 10), compensation")
 
 
-def sim(
-    experiment: str = typer.Argument(..., help=f"One of: {EXPERIMENT_HELP}."),
-    controller: list[str] = typer.Option(None, "--controller", "-c",
-                                         help="mpc or pid (repeat for both; default: the experiment's)."),
-    profile: str = typer.Option(None, "--profile", "-p",
-                                help="Base profile (file or name in profiles/); the experiment's grid is set on top."),
-    horizon: int = typer.Option(None, "--horizon", "-N", help="MPC horizon (default 30)."),
-    compensation: str = typer.Option(None, "--compensation",
-                                     help="paper, sequence or none (default: paper for MPC, none for PID)."),
-    solver: str = typer.Option("daqp", "--solver", help="MPC solver: daqp or osqp."),
-    dt_ms: float = typer.Option(50.0, "--dt-ms", help="Controller period and MPC step [ms]."),
-    watchdog_ms: float = typer.Option(100.0, "--watchdog-ms", help="Plant watchdog [ms]."),
-    seed: int = typer.Option(0, "--seed", help="Seed of the modelled channels."),
-    repeats: int = typer.Option(None, "--repeats", help="Seeds per point (default: the experiment's)."),
-    duration: float = typer.Option(None, "--duration", help="Seconds of motion (default: the motion's)."),
-    out: Path = typer.Option(None, "--out", "-o", help="Output folder (default runs/<experiment>-<time>)."),
-    jobs: int = typer.Option(None, "--jobs", "-j", help="Parallel processes (default: CPU count)."),
-    as_json: bool = typer.Option(False, "--json", help="Print the summary as JSON."),
-) -> int:
-    """Run an experiment in simulation: real controller, nodes and packets; modelled plant and network."""
+_EXPERIMENT = typer.Argument(..., help=f"One of: {EXPERIMENT_HELP}.")
+_CONTROLLER = typer.Option(None, "--controller", "-c",
+                           help="mpc or pid (repeat for both; default: the experiment's).")
+_PROFILE = typer.Option(None, "--profile", "-p",
+                        help="Base profile (file or name in profiles/); the experiment's grid is set on top.")
+_HORIZON = typer.Option(None, "--horizon", "-N", help="MPC horizon (default 30).")
+_COMPENSATION = typer.Option(None, "--compensation",
+                             help="paper, sequence or none (default: paper for MPC, none for PID).")
+_SOLVER = typer.Option("daqp", "--solver", help="MPC solver: daqp or osqp.")
+_DT = typer.Option(50.0, "--dt-ms", help="Controller period and MPC step [ms].")
+_WATCHDOG = typer.Option(100.0, "--watchdog-ms", help="Plant watchdog [ms].")
+_SEED = typer.Option(0, "--seed", help="Seed of the modelled channels (sim) or the first seed (repeats).")
+_REPEATS = typer.Option(None, "--repeats", help="Seeds per point (default: the experiment's).")
+_DURATION = typer.Option(None, "--duration", help="Seconds of motion (default: the motion's).")
+_OUT = typer.Option(None, "--out", "-o", help="Output folder (default runs/<experiment>-<time>).")
+_JSON = typer.Option(False, "--json", help="Print the summary as JSON.")
+
+
+def _cases(experiment: str, controller, profile, horizon, compensation, solver, dt_ms,
+           watchdog_ms, seed, repeats, duration):
     from dataclasses import replace
 
     from nmpc_testbed.experiments import catalog
-    from nmpc_testbed.experiments.plots import plot_experiment
-    from nmpc_testbed.experiments.runner import run_case_sim
-    from nmpc_testbed.experiments.sweep import run_cases, write_summary
     from nmpc_testbed.nodes.settings import LoopSettings
     from nmpc_testbed.profiles import load_profile
 
     exp = catalog.experiment(experiment)
-    base_profile = load_profile(profile) if profile else None
     base = LoopSettings(dt_s=dt_ms / 1e3, state_period_s=dt_ms / 1e3, watchdog_s=watchdog_ms / 1e3,
                         solver=solver)
     if horizon is not None:
         base = replace(base, horizon=horizon)
-    cases = catalog.cases(exp, base_profile=base_profile,
+    cases = catalog.cases(exp, base_profile=load_profile(profile) if profile else None,
                           controllers=tuple(controller) if controller else None, base=base,
                           compensation=compensation, horizon=horizon, seed=seed, repeats=repeats,
                           duration_s=duration)
-    out = out or Path("runs") / f"{experiment}-{time.strftime('%Y%m%d-%H%M%S')}"
+    return exp, cases
+
+
+def _finish(exp, cases, rows, out: Path, mode: str, as_json: bool) -> None:
+    from nmpc_testbed.experiments.plots import plot_experiment
+    from nmpc_testbed.experiments.sweep import write_summary
+
     single = len(cases) == 1
+    if single:
+        figure = out / "response.png"
+    else:
+        write_summary(out, exp, rows, mode=mode, settings_text=_settings_text(cases))
+        figure = plot_experiment(out)
+    if as_json:
+        print_json({"out": str(out), "figure": str(figure), "rows": rows})
+    else:
+        print_rows(rows, exp.metric, title=f"{mode} {exp.name} ({exp.figure})")
+        typer.echo(f"run folder{'s' if not single else ''}: {out}\nfigure: {figure}")
+
+
+def _default_out(experiment: str, mode: str) -> Path:
+    return Path("runs") / f"{mode}-{experiment}-{time.strftime('%Y%m%d-%H%M%S')}"
+
+
+def sim(
+    experiment: str = _EXPERIMENT, controller: list[str] = _CONTROLLER, profile: str = _PROFILE,
+    horizon: int = _HORIZON, compensation: str = _COMPENSATION, solver: str = _SOLVER,
+    dt_ms: float = _DT, watchdog_ms: float = _WATCHDOG, seed: int = _SEED, repeats: int = _REPEATS,
+    duration: float = _DURATION, out: Path = _OUT,
+    jobs: int = typer.Option(None, "--jobs", "-j", help="Parallel processes (default: CPU count)."),
+    as_json: bool = _JSON,
+) -> int:
+    """Run an experiment in simulation: real controller, nodes and packets; modelled plant and network."""
     from rich.progress import Progress
 
+    from nmpc_testbed.experiments.runner import run_case_sim
+    from nmpc_testbed.experiments.sweep import run_cases
+
+    exp, cases = _cases(experiment, controller, profile, horizon, compensation, solver, dt_ms,
+                        watchdog_ms, seed, repeats, duration)
+    out = out or _default_out(experiment, "sim")
     with Progress(transient=True) as bar:
         task = bar.add_task(f"sim {experiment}", total=len(cases))
-        if single:
+        if len(cases) == 1:
             rows = [run_case_sim(cases[0], out, plot=True)]
             bar.advance(task)
         else:
             rows = run_cases(cases, out, jobs=jobs, progress=lambda _r: bar.advance(task))
-    if not single:
-        write_summary(out, exp, rows, mode="sim", settings_text=_settings_text(cases))
-        figure = plot_experiment(out)
-    else:
-        figure = out / "response.png"
-    if as_json:
-        print_json({"out": str(out), "figure": str(figure), "rows": rows})
-    else:
-        print_rows(rows, exp.metric, title=f"sim {experiment} ({exp.figure})")
-        typer.echo(f"run folder{'s' if not single else ''}: {out}\nfigure: {figure}")
+    _finish(exp, cases, rows, out, "sim", as_json)
+    return 0
+
+
+def run(
+    experiment: str = _EXPERIMENT, controller: list[str] = _CONTROLLER, profile: str = _PROFILE,
+    horizon: int = _HORIZON, compensation: str = _COMPENSATION, solver: str = _SOLVER,
+    dt_ms: float = _DT, watchdog_ms: float = _WATCHDOG, seed: int = _SEED, repeats: int = _REPEATS,
+    duration: float = _DURATION, out: Path = _OUT,
+    robot: str = typer.Option("mock", "--robot", help="mock (our URSim-free UR in the plant namespace) "
+                              "or ur:ADDRESS (a UR or URSim the plant host reaches)."),
+    name: str = typer.Option("nt", "--name", help="Testbed to use; brought up (and removed after) if it is not up."),
+    topology: str = typer.Option("two-host", "--topology", help="Topology for a testbed this run brings up."),
+    engine: str = typer.Option("auto", "--engine", help="auto, netem or userspace (for a testbed this run brings up)."),
+    as_json: bool = _JSON,
+) -> int:
+    """Run an experiment in the lab: real namespaces, bridge, impairment, UDP, ur-rtde and robot (or mock)."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from nmpc_testbed.experiments.lab import LabOptions, run_case_lab
+    from nmpc_testbed.lab import topology as topo
+    from nmpc_testbed.profiles import load_topology
+
+    exp, cases = _cases(experiment, controller, profile, horizon, compensation, solver, dt_ms,
+                        watchdog_ms, seed, repeats, duration)
+    if exp.sim_only:
+        raise typer.BadParameter(f"{experiment} runs in sim only")
+    out = out or _default_out(experiment, "lab")
+    created = False
+    try:
+        topo.load_state(name)
+    except Exception:
+        # Up once for all cases (each case shapes it to its own profile, and back).
+        topo.build(load_topology(topology), cases[0].profile, name, engine)
+        created = True
+    rows = []
+    try:
+        with Progress(TextColumn("{task.description}"), BarColumn(), TimeRemainingColumn(),
+                      transient=True) as bar:
+            task = bar.add_task(f"lab {experiment}", total=len(cases))
+            for i, case in enumerate(cases):
+                bar.update(task, description=f"lab {experiment}: {case.name} ({i + 1}/{len(cases)})")
+                target = out if len(cases) == 1 else out / case.name
+                rows.append(run_case_lab(case, target, LabOptions(testbed=name, robot=robot),
+                                         progress=lambda f, i=i: bar.update(task, completed=i + f)))
+    finally:
+        if created:
+            topo.teardown(name)
+    _finish(exp, cases, rows, out, "lab", as_json)
     return 0
 
 
@@ -155,4 +227,5 @@ def report(
 
 def register(app: typer.Typer) -> None:
     app.command()(sim)
+    app.command()(run)
     app.command()(report)

@@ -75,8 +75,6 @@ def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[
     s = core.settings
     period_ns = round(s.robot_period_s * 1e9)
     every = s.ticks_per_state
-    poller = select.poll()
-    poller.register(sock, select.POLLIN)
     state: JointState | None = None
     was_stopped = None
     k = 0
@@ -104,9 +102,10 @@ def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[
 
     try:
         while not should_stop():
-            now_mono = time.monotonic_ns()
-            wait_ms = max(0.0, (next_tick - now_mono) / 1e6)
-            if wait_ms > 0 and poller.poll(wait_ms):
+            wait_s = (next_tick - time.monotonic_ns()) / 1e9
+            # select takes microseconds (poll only whole milliseconds, rounded up: up
+            # to 1 ms late every tick).
+            if wait_s > 0 and select.select([sock], [], [], wait_s)[0]:
                 while True:
                     try:
                         data, _peer = sock.recvfrom(RECV_BYTES)
@@ -115,6 +114,10 @@ def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[
                     now = clock_ns()
                     if core.on_datagram(data, now):
                         cmd = core.command(now)
+                        # The velocity target is built on the robot's current velocity:
+                        # read it now, not at the last tick.
+                        with contextlib.suppress(RobotError):
+                            state = robot.read_state()
                         apply(cmd, now)
                         if log is not None and not cmd.stop:
                             log.applied["t_ns"].append(clock_ns())

@@ -1,0 +1,338 @@
+"""A case run in the lab: real namespaces, real UDP across the impaired bridge, real time.
+
+``run_case_lab`` brings the testbed up if it is not (or shapes the named one to the
+case's profile), starts the mock UR controller and the plant node in the plant host's
+namespace and the controller node in the controller host's, plays the profile's
+schedule, waits for the motion to end, stops everything it started (the plant first,
+so the robot is stopped before anything else goes), gathers the logs into one run
+folder with the same layout as ``sim``, scores it on the robot's own truth (the mock's
+500 Hz trace), and leaves the testbed as it found it.
+
+The processes share this host's clocks: packets carry CLOCK_REALTIME stamps, the mock's
+trace CLOCK_MONOTONIC; the plant node logs both, which joins them.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import shutil
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from nmpc_testbed.errors import LabError, RunError
+from nmpc_testbed.experiments.catalog import Case
+from nmpc_testbed.experiments.metrics import Trace, percentiles
+from nmpc_testbed.experiments.references import motion
+from nmpc_testbed.experiments.runfolder import RunFolder, read_csv
+from nmpc_testbed.experiments.runner import _headline, case_meta, score
+from nmpc_testbed.nodes.process import CONTROL_PORT, PLANT_PORT, TAIL_S
+from nmpc_testbed.profiles import impairment_to_table
+
+# From launch to the start of the motion: imports (about 1 s each), ur-rtde's connect
+# and script upload, then a closed loop holding still for a while before it moves.
+STARTUP_S = 4.0
+STOP_TIMEOUT_S = 10.0
+
+
+@dataclass
+class LabOptions:
+    testbed: str = "nt"
+    topology: str = "two-host"
+    engine: str = "auto"
+    robot: str = "mock"  # or ur:ADDRESS (a real robot reached from the plant host)
+    keep_testbed: bool = False  # leave a testbed this run brought up
+
+
+class _Procs:
+    """The processes a run started, stopped in a fixed order, each by its PID."""
+
+    def __init__(self) -> None:
+        self.items: list[tuple[str, subprocess.Popen]] = []
+
+    def start(self, name: str, testbed: str, host: str, argv: list[str], log: Path) -> None:
+        """Start ``argv`` in a host's namespace, output to ``log``, in a session of its
+        own (a Ctrl-C reaches this process only, which then stops them in order)."""
+        from nmpc_testbed.lab.topology import run_in_host
+
+        with open(log, "wb") as f:  # the child keeps its own copy of the descriptor
+            p = run_in_host(testbed, host, argv, stdout=f, stderr=subprocess.STDOUT,
+                            start_new_session=True)
+        self.items.append((name, p))
+
+    def get(self, name: str) -> subprocess.Popen | None:
+        return next((p for n, p in self.items if n == name), None)
+
+    def stop(self, order: tuple[str, ...], timeout_s: float = STOP_TIMEOUT_S) -> dict[str, int | None]:
+        codes: dict[str, int | None] = {}
+        for name in order:
+            p = self.get(name)
+            if p is None:
+                continue
+            if p.poll() is None:
+                with contextlib.suppress(ProcessLookupError):
+                    p.send_signal(signal.SIGTERM)
+                try:
+                    p.wait(timeout_s)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait()
+            codes[name] = p.returncode
+        return codes
+
+
+def _python() -> list[str]:
+    return [sys.executable, "-m", "nmpc_testbed"]
+
+
+def _wait_listening(netns: str, address: str, port: int, timeout_s: float,
+                    alive: Callable[[], bool]) -> None:
+    """Wait until something accepts TCP connections at address:port inside ``netns``."""
+    from nmpc_testbed.lab.netns import call_in_netns
+
+    def probe(addr: str, p: int) -> bool:
+        import socket
+
+        with socket.socket() as s:
+            s.settimeout(0.2)
+            return s.connect_ex((addr, p)) == 0
+
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if not alive():
+            raise RunError(f"the mock robot at {address} exited before it listened")
+        if call_in_netns(netns, probe, address, port):
+            return
+        time.sleep(0.1)
+    raise RunError(f"the mock robot at {address}:{port} did not listen within {timeout_s:g} s")
+
+
+def run_case_lab(case: Case, out: Path, options: LabOptions | None = None, *,
+                 progress: Callable[[float], None] | None = None) -> dict[str, Any]:
+    """Run ``case`` in the lab into the run folder ``out``; return its summary row."""
+    from nmpc_testbed.lab import topology as topo
+    from nmpc_testbed.profiles import load_topology
+
+    opt = options or LabOptions()
+    folder = RunFolder.create(out, {**case_meta(case, "lab"), "lab": {
+        "testbed": opt.testbed, "topology": opt.topology, "engine_requested": opt.engine,
+        "robot": opt.robot}}, overwrite=True)
+    logs = folder.path / "logs"
+    logs.mkdir(exist_ok=True)
+
+    # The testbed: ours to bring up and remove, or someone's to shape and restore.
+    previous = None
+    created = False
+    try:
+        previous = topo.load_state(opt.testbed)
+    except LabError:
+        previous = None
+    try:
+        if previous is None:
+            topo.build(load_topology(opt.topology), case.profile, opt.testbed, opt.engine)
+            created = True
+        else:
+            topo.shape(opt.testbed, case.profile)
+    except BaseException:
+        folder.finish("partial", error="the testbed could not be brought up or shaped")
+        raise
+    st = topo.load_state(opt.testbed)
+    procs = _Procs()
+    keydir = Path(tempfile.mkdtemp(prefix="nmpc-run-key-"))
+    status = "complete"
+    error: str | None = None
+    interrupted = False
+    codes: dict[str, int | None] = {}
+    t0_ns = 0
+    try:
+        from nmpc_testbed import wire
+
+        key = keydir / "key"
+        wire.generate_key(key)
+        s = case.settings
+        ctl, plant = st.controller, st.plant
+        robot_spec = opt.robot
+        if opt.robot == "mock":
+            procs.start("mock", opt.testbed, plant.name, _python() + [
+                "mock-robot", "--address", plant.ip, "--trace", str(logs / "robot-trace.csv"),
+                "--stats", str(logs / "robot-stats.json")], logs / "mock.log")
+            _wait_listening(plant.netns, plant.ip, 30004, 15.0,
+                            lambda: procs.get("mock").poll() is None)
+            robot_spec = f"ur:{plant.ip}"
+        t0_ns = time.time_ns() + round(STARTUP_S * 1e9)
+        common = ["--key", str(key), "--t0-ns", str(t0_ns), "--duration", str(case.duration_s),
+                  "--dt-ms", str(s.dt_s * 1e3), "--compensation", s.compensation, "--json"]
+        procs.start("controller", opt.testbed, ctl.name, _python() + [
+            "serve", "--bind", f"{ctl.ip}:{CONTROL_PORT}", "--controller", s.controller,
+            "--horizon", str(s.horizon), "--solver", s.solver, "--motion", case.motion,
+            "--log", str(logs), *common], logs / "controller.out")
+        procs.start("plant", opt.testbed, plant.name, _python() + [
+            "client", "--server", f"{ctl.ip}:{CONTROL_PORT}", "--bind", f"{plant.ip}:{PLANT_PORT}",
+            "--robot", robot_spec, "--watchdog-ms", str(s.watchdog_s * 1e3), "--log", str(logs),
+            *common], logs / "plant.out")
+        schedule = list(case.profile.schedule)
+        end_ns = t0_ns + round((case.duration_s + TAIL_S) * 1e9)
+        while True:
+            now = time.time_ns()
+            while schedule and now >= t0_ns + round(schedule[0].at_s * 1e9):
+                step = schedule.pop(0)
+                topo.apply_impairments(opt.testbed, step.forward, step.backward,
+                                       source=f"{case.profile.source} schedule at {step.at_s:g} s")
+            if progress is not None:
+                progress(min(1.0, max(0.0, (now - t0_ns) / 1e9 / case.duration_s)))
+            for name in ("plant", "controller"):
+                p = procs.get(name)
+                if p is not None and p.poll() is not None and now < end_ns:
+                    raise RunError(f"the {name} node exited early (code {p.returncode}); "
+                                   f"see {logs / (name + '.out')}")
+            if procs.get("plant").poll() is not None and procs.get("controller").poll() is not None:
+                break
+            if now > end_ns + round(STOP_TIMEOUT_S * 1e9):
+                raise RunError("the nodes did not finish on time")
+            time.sleep(0.05)
+    except KeyboardInterrupt:
+        interrupted = True
+        status, error = "partial", "interrupted (Ctrl-C): robot stopped first, then the rest"
+    except BaseException as e:
+        status, error = "partial", f"{type(e).__name__}: {e}"
+        if not isinstance(e, Exception):
+            raise
+    finally:
+        # The plant first: it stops the robot before anything else goes away.
+        codes = procs.stop(("plant", "controller", "mock"))
+        shutil.rmtree(keydir, ignore_errors=True)
+        restore_error = None
+        try:
+            counters = topo.status(opt.testbed).get("counters")
+        except Exception as e:  # the folder must still be written
+            counters = {"error": str(e)}
+        try:
+            if created and not opt.keep_testbed:
+                topo.teardown(opt.testbed)
+            elif previous is not None:
+                topo.shape(opt.testbed, previous.profile)
+        except Exception as e:
+            restore_error = f"could not restore testbed {opt.testbed!r}: {e}"
+        row = _finish(folder, case, t0_ns, status, error, codes, counters, restore_error, st)
+    if interrupted:
+        raise KeyboardInterrupt
+    return row
+
+
+def _finish(folder: RunFolder, case: Case, t0_ns: int, status: str, error: str | None,
+            codes: dict, counters: Any, restore_error: str | None, st) -> dict[str, Any]:
+    logs = folder.path / "logs"
+    extra: dict[str, Any] = {"exit_codes": codes, "engine": st.engine, "engine_note": st.engine_note,
+                             "engine_counters": counters}
+    if restore_error:
+        extra["restore_error"] = restore_error
+    row: dict[str, Any] = {"case": case.name, **case.labels}
+    try:
+        trace = assemble_trace(logs, case, t0_ns)
+    except (OSError, ValueError, KeyError) as e:
+        folder.finish("partial", error=error or f"no usable trace: {e}", **extra)
+        row.update(status="partial", error=error or str(e))
+        return row
+    folder.write_table("trace", trace.columns())
+    for name in ("controller.csv", "plant.csv"):
+        if (logs / name).exists():
+            shutil.copyfile(logs / name, folder.path / name)
+    loop = loop_report(logs, case)
+    ref = motion(case.motion)
+    metrics = score(trace, ref, extra={"loop": loop})
+    folder.write_json("metrics", {**metrics.as_dict(), "counters": _node_counters(logs),
+                                  "engine_counters": counters})
+    try:
+        from nmpc_testbed.experiments.plots import plot_run
+
+        plot_run(folder.path)
+    except Exception as e:  # a figure is not worth losing the run for
+        extra["plot_error"] = str(e)
+    folder.finish(status, **({"error": error} if error else {}), **extra)
+    row.update(_headline(metrics), status=status,
+               loop_overhead_median_ms=loop.get("overhead_ms", {}).get("p50"),
+               loop_overhead_p99_ms=loop.get("overhead_ms", {}).get("p99"))
+    return row
+
+
+def _node_counters(logs: Path) -> dict[str, Any]:
+    out = {}
+    for name in ("controller", "plant"):
+        p = logs / f"{name}.json"
+        if p.exists():
+            out[name] = json.loads(p.read_text())
+    stats = logs / "robot-stats.json"
+    if stats.exists():
+        out["robot"] = json.loads(stats.read_text())
+    return out
+
+
+def assemble_trace(logs: Path, case: Case, t0_ns: int) -> Trace:
+    """The robot's truth (the mock's trace, or the plant's own reads of a real robot),
+    joined with what the plant applied, on the run's time axis."""
+    plant = read_csv(logs / "plant.csv")
+    if plant["t_ns"].size == 0:
+        raise ValueError("the plant node logged no tick")
+    # realtime - monotonic on this host, from the plant's own pairs of stamps.
+    offset = float(np.median(plant["t_ns"] - plant["mono_ns"]))
+    truth_file = logs / "robot-trace.csv"
+    if truth_file.exists():
+        truth = read_csv(truth_file)
+        t_real = truth["mono_time_ns"] + offset
+        q = np.column_stack([truth[f"q_rad_{j}"] for j in range(6)])
+        qd = np.column_stack([truth[f"qd_rad_s_{j}"] for j in range(6)])
+    else:
+        t_real = plant["t_ns"]
+        q = np.column_stack([plant[f"q_rad_{j}"] for j in range(6)])
+        qd = np.column_stack([plant[f"qd_rad_s_{j}"] for j in range(6)])
+    t = (t_real - t0_ns) / 1e9
+    keep = (t >= 0) & (t <= case.duration_s)
+    t, q, qd, t_real = t[keep], q[keep], qd[keep], t_real[keep]
+    if t.size == 0:
+        raise ValueError("no robot sample inside the motion's time span")
+    # The command in force at each robot tick: the plant's last one before it.
+    idx = np.searchsorted(plant["t_ns"], t_real, side="right") - 1
+    idx = np.clip(idx, 0, plant["t_ns"].size - 1)
+    u = np.column_stack([plant[f"u_rad_s2_{j}"][idx] for j in range(6)])
+    stopped = plant["stopped"][idx].astype(bool)
+    based = plant["based_on_ns"][idx]
+    age = np.where(stopped | (based == 0), np.nan, (t_real - based) / 1e9)
+    ref = motion(case.motion).evaluate(t)
+    return Trace(t_s=t, q_rad=q, qd_rad_s=qd, q_ref_rad=ref[:, :, 0], qd_ref_rad_s=ref[:, :, 1],
+                 u_rad_s2=np.where(stopped[:, None], 0.0, u), stopped=stopped, control_age_s=age)
+
+
+def loop_report(logs: Path, case: Case) -> dict[str, Any]:
+    """What the loop itself added, and what the network did, from the nodes' stamps.
+
+    overhead = (control applied at the plant) - (sample time of the state it came from)
+               - (configured forward delay + configured backward delay)
+    """
+    out: dict[str, Any] = {}
+    applied = read_csv(logs / "plant-applied.csv") if (logs / "plant-applied.csv").exists() else {}
+    configured_s = case.profile.forward.delay_s + case.profile.backward.delay_s
+    if applied and applied["t_ns"].size:
+        loop_s = (applied["t_ns"] - applied["based_on_ns"]) / 1e9
+        out["state_to_applied_ms"] = percentiles(loop_s * 1e3, (1, 50, 99))
+        out["overhead_ms"] = percentiles((loop_s - configured_s) * 1e3, (1, 50, 99))
+        out["forward_delay_ms"] = percentiles((applied["t_ns"] - applied["send_time_ns"]) / 1e6,
+                                              (1, 50, 99))
+    ctl = logs / "controller.csv"
+    if ctl.exists():
+        c = read_csv(ctl)
+        if c["t_recv_ns"].size:
+            out["backward_delay_ms"] = percentiles(c["state_age_s"] * 1e3, (1, 50, 99))
+            out["solve_time_us"] = percentiles(c["solve_time_us"], (50, 99))
+    out["configured"] = {"forward": impairment_to_table(case.profile.forward),
+                         "backward": impairment_to_table(case.profile.backward)}
+    return out
+
