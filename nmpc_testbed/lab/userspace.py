@@ -4,7 +4,8 @@ For kernels without ``sch_netem``. Inside the testbed's switch namespace (never 
 host's), iptables-nft (and ip6tables-nft) rules on the FORWARD chain queue every
 bridged IP packet by the bridge port it is about to leave by: out by the port toward
 the plant = the forward channel (queue 1), out by the port toward the controller = the
-backward channel (queue 2). That is the egress of a port, where netem would sit.
+backward channel (queue 2). That is the egress of a port, where netem would sit (with
+``path = "ingress"``, the port it came in by instead).
 
 A consumer process in that namespace holds each packet and answers the kernel: DROP
 when ``Channel`` says lost (or over ``limit``), ACCEPT at the release time ``Channel``
@@ -49,8 +50,8 @@ What the engine does about netem's settings, and where it differs:
 Seeds: ``apply(..., seed=)``, else a random seed; either way it is recorded in the state
 folder and shown by ``health``. The forward channel uses ``direction_seed(seed,
 "forward")``, the backward one ``direction_seed(seed, "backward")``; the bit a corrupt
-packet gets flipped comes from a third stream, so the channels draw exactly what a
-``Channel`` in the sim mode draws.
+packet gets flipped comes from a third stream, so each channel draws exactly what a
+``Channel`` seeded the same way draws in the sim mode, given the same packets.
 """
 
 from __future__ import annotations
@@ -535,6 +536,10 @@ class UserspaceEngine:
             for d in DIRECTIONS:
                 if not status["directions"][d]["kernel"].get("bound"):
                     problems.append(f"{d} queue {QUEUES[d]} is not bound to the consumer")
+                unsent = status["directions"][d]["counters"]["duplicates_unsent"]
+                if unsent:
+                    problems.append(f"{d}: {unsent} duplicate copies could not be sent (no "
+                                    "single MAC learned behind the port)")
         out["ok"] = not problems
         out["detail"] = "; ".join(problems) if problems else (
             f"consumer pid {pid} answering, rules in place")
@@ -890,6 +895,10 @@ class Consumer:
         heap = self.heap
         pop = heapq.heappop
         directions = self.directions
+        batch = self.batch
+        pack = nq.pack_verdict_into
+        accept = nq.NF_ACCEPT
+        full = self.BATCH_BYTES - nq.VERDICT_LEN
         # How late the consumer itself is (not counting the lead): what health reports.
         late_after = time.monotonic_ns() - LATE_NS
         while heap and heap[0][0] <= now:
@@ -901,8 +910,10 @@ class Consumer:
             d = directions[queue]
             d.held -= 1
             d.sent += 1
-            if payload is None:
-                self._verdict(queue, packet_id, nq.NF_ACCEPT)
+            if payload is None:  # the usual: a plain verdict, packed in place
+                if self.batch_off > full:
+                    self._flush()
+                self.batch_off = pack(batch, self.batch_off, queue, packet_id, accept)
             elif packet_id < 0:
                 self._inject(d, payload)
             else:
