@@ -164,6 +164,28 @@ def test_rate_serialises_by_frame_size(make_testbed, bench):
     assert abs(median - 8.336) <= 0.3, f"median gap {median:.3f} ms, want 8.336: {gaps_ms}"
 
 
+def test_a_full_queue_drops_what_exceeds_the_limit(make_testbed, bench):
+    # 100 packets in 50 ms into a 100 ms delay: nothing leaves before the burst ends, so
+    # the 10-packet queue takes the first 10 and drops the other 90.
+    tb = make_testbed({"forward": {"delay_ms": 100, "limit_packets": 10}})
+    r = bench.probe(tb, 2000, 100, {"forward": 0.100}, directions=("forward",)).results
+    counters = engine_by_name("userspace").counters(tb.ports)["forward"]
+    assert r["forward"].received == 10 and sorted(r["forward"].seq) == list(range(10)), \
+        r["forward"].summary()
+    assert counters["dropped_limit"] == 90 and counters["sent"] == 10, counters
+
+
+def test_reordered_packets_go_at_once_and_overtake(make_testbed, bench):
+    tb = make_testbed({"forward": {"delay_ms": 50, "reorder_pct": 25}})
+    r = bench.probe(tb, 500, 1000, {"forward": 0.050}, directions=("forward",)).results
+    fwd = r["forward"]
+    counters = engine_by_name("userspace").counters(tb.ports)["forward"]
+    at_once = sum(e < -40 for e in fwd.error_ms)  # about 50 ms early = not delayed
+    assert fwd.received == 1000 and at_once == counters["reordered"], (fwd.summary(), counters)
+    assert abs(at_once / 1000 - 0.25) <= 3 * math.sqrt(0.25 * 0.75 / 1000), fwd.summary()
+    assert fwd.reordered > 0, fwd.summary()
+
+
 def test_corrupted_packets_fail_their_checksum_at_the_receiver(make_testbed, bench):
     tb = make_testbed({"forward": {"delay_ms": 1, "corrupt_pct": 100}})
     r = bench.probe(tb, 500, 200, {"forward": 0.001}, directions=("forward",),
