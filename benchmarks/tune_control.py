@@ -156,31 +156,78 @@ def _no_delay_ise(controller: Controller) -> dict[str, float]:
             for name, (motion, duration) in motions().items()}
 
 
-def tune_pid(dt_s: float = 0.05, verbose: bool = True) -> tuple[PidGains, dict[str, float]]:
+def pid_loop_eigenvalues(gains: PidGains, dt_s: float, with_integral: bool = True) -> np.ndarray:
+    """Eigenvalues of the linear (unsaturated) PID loop at dt, no delay, with the
+    integral as pid.py forms it (I_k = I_{k-1} + e_k h); state (q_k, qd_k, I_{k-1}).
+    ``with_integral=False``: the proportional-derivative loop alone (ki = 0)."""
+    a = np.array([[1.0, dt_s], [0.0, 1.0]])
+    b = np.array([0.5 * dt_s * dt_s, dt_s])
+    ki = gains.ki if with_integral else 0.0
+    # u_k = -(kp + ki h) q_k - kd qd_k + ki I_{k-1}
+    k = np.array([-(gains.kp + ki * dt_s), -gains.kd, ki])
+    big = np.zeros((3, 3))
+    big[:2, :2] = a
+    big[:2, :] += np.outer(b, k)
+    big[2] = [-dt_s, 0.0, 1.0]
+    if not with_integral:
+        big = big[:2, :2]
+    return np.linalg.eigvals(big)
+
+
+def pid_loop_spectral_radius(gains: PidGains, dt_s: float, with_integral: bool = True) -> float:
+    return float(np.max(np.abs(pid_loop_eigenvalues(gains, dt_s, with_integral))))
+
+
+def tune_pid(dt_s: float = 0.05, verbose: bool = True,
+             constrained: bool = True) -> tuple[PidGains, dict[str, float]]:
     """Gains minimising sum over motions of ISE_pid / ISE_mpc (no delay), Nelder-Mead in
-    log-gains from a few starts. Returns the gains and their ISE per motion."""
+    log-gains from a few starts.
+
+    With ``constrained`` (the default) the sampled linear loop must be a sane design:
+    the proportional-derivative loop decays per step at least as fast as the MPC's own
+    linear loop (spectral radius <= the MPC's, 0.872 at 50 ms), it has no mode that
+    alternates sign from one step to the next (every eigenvalue's real part >= 0: such a
+    mode flips the acceleration between the bounds), and the full loop with its integral
+    is stable (spectral radius < 0.999). The PID then cannot lean on the +-4 rad/s^2
+    clip for stability, as the unconstrained optimum does.
+    Without it the optimum is a chattering bang-bang law (kp ~ 150, kd ~ 45 at 50 ms,
+    linear-loop spectral radius ~ 1.5), no fair stand-in for a PID.
+    Returns the gains and their ISE per motion."""
     from scipy.optimize import minimize
 
     model = JointModel()
-    mpc_ise = _no_delay_ise(Mpc.build(model, dt_s))
+    mpc = Mpc.build(model, dt_s)
+    mpc_ise = _no_delay_ise(mpc)
+    rho_mpc = delayed_loop_spectral_radius(mpc, 0.0)
 
     def objective(log_gains: np.ndarray) -> float:
-        kp, ki, kd = np.exp(log_gains)
-        ise = _no_delay_ise(Pid.build(model, dt_s, gains=PidGains(kp, ki, kd)))
+        gains = PidGains(*np.exp(log_gains))
+        if constrained:
+            pd = pid_loop_eigenvalues(gains, dt_s, with_integral=False)
+            slower = float(np.max(np.abs(pd))) - rho_mpc
+            ringing = -float(np.min(pd.real))
+            unstable = pid_loop_spectral_radius(gains, dt_s) - 0.999
+            if slower > 0 or ringing > 0 or unstable > 0:
+                return 100.0 + 1000.0 * sum(max(v, 0.0) for v in (slower, ringing, unstable))
+        ise = _no_delay_ise(Pid.build(model, dt_s, gains=gains))
         return sum(ise[name] / mpc_ise[name] for name in ise)
 
     best = None
-    for start in ((20.0, 2.0, 8.0), (40.0, 10.0, 15.0), (80.0, 20.0, 25.0)):
+    for start in ((20.0, 2.0, 8.0), (36.0, 5.0, 15.0), (60.0, 10.0, 20.0)):
         res = minimize(objective, np.log(start), method="Nelder-Mead",
                        options={"xatol": 0.02, "fatol": 1e-3, "maxfev": 150})
         if verbose:
             kp, ki, kd = np.exp(res.x)
-            print(f"  start {start}: kp={kp:.2f} ki={ki:.2f} kd={kd:.2f} objective={res.fun:.4f}"
-                  f" ({res.nfev} runs)")
+            g = PidGains(kp, ki, kd)
+            rho = pid_loop_spectral_radius(g, dt_s)
+            rho_pd = pid_loop_spectral_radius(g, dt_s, with_integral=False)
+            print(f"  start {start}: kp={kp:.2f} ki={ki:.2f} kd={kd:.2f} rho={rho:.3f} "
+                  f"rho_pd={rho_pd:.3f} "
+                  f"objective={res.fun:.4f} ({res.nfev} runs)")
         if best is None or res.fun < best.fun:
             best = res
     kp, ki, kd = np.exp(best.x)
-    gains = PidGains(round(float(kp), 1), round(float(ki), 1), round(float(kd), 1))
+    gains = PidGains(round(float(kp), 2), round(float(ki), 2), round(float(kd), 2))
     return gains, _no_delay_ise(Pid.build(model, dt_s, gains=gains))
 
 
@@ -189,10 +236,13 @@ def report_pid(dt_s: float = 0.05) -> None:
           "sum of ISE_pid / ISE_mpc over sine and multistep")
     gains, pid_ise = tune_pid(dt_s)
     model = JointModel()
-    mpc_ise = _no_delay_ise(Mpc.build(model, dt_s))
+    mpc = Mpc.build(model, dt_s)
+    mpc_ise = _no_delay_ise(mpc)
     default_ise = _no_delay_ise(Pid.build(model, dt_s))
-    print(f"chosen gains: kp={gains.kp} ki={gains.ki} kd={gains.kd}  "
-          f"(pid.py PID_GAINS: kp={PID_GAINS.kp} ki={PID_GAINS.ki} kd={PID_GAINS.kd})")
+    print(f"chosen gains: kp={gains.kp} ki={gains.ki} kd={gains.kd} "
+          f"(linear-loop rho {pid_loop_spectral_radius(gains, dt_s):.3f}, MPC's "
+          f"{delayed_loop_spectral_radius(mpc, 0.0):.3f}); pid.py PID_GAINS: kp={PID_GAINS.kp} "
+          f"ki={PID_GAINS.ki} kd={PID_GAINS.kd} (rho {pid_loop_spectral_radius(PID_GAINS, dt_s):.3f})")
     print(f"{'motion':<10} {'ISE MPC':>12} {'ISE PID tuned':>14} {'ISE PID default':>16}")
     for name in mpc_ise:
         print(f"{name:<10} {mpc_ise[name]:12.3e} {pid_ise[name]:14.3e} {default_ise[name]:16.3e}")

@@ -15,8 +15,10 @@ Two backends, both built once in ``Mpc.build``:
   on u, general constraints on the predicted angle and velocity). Because H is positive
   definite, the unconstrained optimum (a precomputed linear map of x0 and the reference)
   IS the QP optimum whenever it meets every constraint; that is checked for all joints
-  in one matrix product, and DAQP runs only for the joints where it does not. DAQP is
-  warm-started from the joint's previous active set, carried in ``MpcMemory.warm``.
+  in one matrix product. For a joint where it does not, the step next tries exact
+  certificates for saturation at the start of the horizon (see ``_DaqpBackend``), and
+  only then runs DAQP, warm-started from the joint's previous active set (carried in
+  ``MpcMemory.warm``).
 - ``osqp`` (the paper's solver): ONE sparse QP for all six joints (states and inputs as
   variables, dynamics as equalities), set up once; per step only q, l, u change, warm
   started from the previous primal/dual pair in ``MpcMemory.warm``. Tolerance 1e-6 with
@@ -30,7 +32,9 @@ A failed or infeasible solve never raises: the step falls back to the previous o
 sequence shifted by the steps elapsed since it was computed (padded with zeros), and
 when there is none or it is used up, to the unconstrained sequence clipped to the bounds.
 ``ControlStep.status`` names the path taken. Every returned input is finite and within
-the bounds.
+the bounds. (A non-finite input is spotted through the product it spoils; numpy may
+then report "invalid value encountered in matmul" as a RuntimeWarning. Checking first
+would cost every step a few microseconds.)
 
 One ``Mpc`` serves any number of loops as long as they step it one at a time (the solver
 workspaces are reused in place; every warm start comes from ``memory``).

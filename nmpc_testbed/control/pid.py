@@ -12,15 +12,24 @@ Anti-windup: conditional integration (clamping). The integral is not advanced in
 step where the unclipped output is beyond the bound AND the error would push it further
 out; it resumes as soon as the output comes back inside or the error changes sign.
 
-Default gains (``PID_GAINS``) and how they were chosen: ``benchmarks/tune_control.py
-pid`` minimises the no-delay tracking error of the paper's two reference motions (a
-1 rad, 4 s sine on one joint; a multi-step of 0.5, 1, 1.5 and 2 rad steps, 3 s each)
-in a discrete closed loop: controller at dt = 50 ms, exact ZOH double-integrator plant
-sub-stepped at 500 Hz, no network delay, the same +-4 rad/s^2 bound. The objective is
-the sum of the two motions' mean squared angle errors, each divided by the MPC's own
-error on that motion (so both motions count equally). Nelder-Mead from a grid of
-starts, gains kept positive. Result (rerun the script to reproduce): see the numbers
-next to the constants.
+Default gains (``PID_GAINS``) and how they were chosen: ``python -m
+benchmarks.tune_control pid`` minimises the no-delay tracking error on the experiments'
+two reference motions (``experiments.references``: the 1 rad, 6 s sine of one joint;
+the six-joint multi-step) in a discrete closed loop: controller at dt = 50 ms, exact
+ZOH double-integrator plant sub-stepped at 500 Hz, no network delay, the same
++-4 rad/s^2 bound. Objective: the sum over the two motions of ISE_pid / ISE_mpc (so
+both count equally), Nelder-Mead in log-gains from three starts. Left free, that
+optimum is a chattering bang-bang law (kp ~ 150, kd ~ 45: its sampled linear loop is
+unstable, spectral radius ~ 1.5, and only the clip holds it), which is no fair stand-in
+for a PID; so the search is restricted to sane sampled designs: the PD loop decays per
+step at least as fast as the MPC's own linear loop (spectral radius <= 0.872 at 50 ms),
+has no mode that flips sign every step (eigenvalues with real part >= 0), and the loop
+with its integral is stable (spectral radius < 0.999). Result (dt = 50 ms):
+kp = 85.52, ki = 3.46, kd = 22.11; no-delay ISE sine 1.69e-4 rad^2 (MPC 9.76e-5),
+multi-step 1.04e-1 (MPC 2.07e-2: the MPC sees the steps coming in its reference
+preview, a PID cannot). The objective is flat near the optimum (6.76 here against 6.79
+for kp = 62, kd = 20), so the gains are a choice within a broad valley, not a knife edge.
+For another dt, rerun the script; the gains are tuned for 50 ms.
 """
 
 from __future__ import annotations
@@ -46,8 +55,8 @@ class PidGains:
 
 
 # From ``python -m benchmarks.tune_control pid`` (dt = 50 ms, no delay); see the module
-# docstring for the procedure.
-PID_GAINS = PidGains(kp=37.0, ki=6.0, kd=13.0)
+# docstring for the procedure and the errors they give.
+PID_GAINS = PidGains(kp=85.52, ki=3.46, kd=22.11)
 
 
 @dataclass(frozen=True, slots=True)
