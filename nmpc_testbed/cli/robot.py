@@ -8,6 +8,14 @@ from typing import Annotated
 
 import typer
 
+from nmpc_testbed.errors import TestbedError
+
+
+class MockOptionError(TestbedError, ValueError):
+    """A ``mock-robot`` option is invalid (a usage error: exit code 2)."""
+
+    exit_code = 2
+
 
 def _parse_q0(text: str | None) -> tuple[float, ...]:
     if text is None:
@@ -17,12 +25,11 @@ def _parse_q0(text: str | None) -> tuple[float, ...]:
     except ValueError:
         values = ()
     if len(values) != 6:
-        raise typer.BadParameter(f"{text!r}: expected 6 comma-separated joint angles in rad, "
-                                 "e.g. 0,-1.57,0,-1.57,0,0", param_hint="--q0")
+        raise MockOptionError(f"--q0 {text!r}: expected 6 comma-separated joint angles in rad, "
+                              "e.g. 0,-1.57,0,-1.57,0,0")
     # Same range as the joints (robot/physics.py): +-2 pi.
     if any(not abs(v) <= 6.283185307179586 for v in values):
-        raise typer.BadParameter(f"{text!r}: each angle must be within -6.283..6.283 rad",
-                                 param_hint="--q0")
+        raise MockOptionError(f"--q0 {text!r}: each angle must be within -6.283..6.283 rad")
     return values
 
 
@@ -43,11 +50,11 @@ def register(app: typer.Typer) -> None:
             "--controller-version", help="PolyScope version reported on RTDE and the "
             "dashboard (5.4 or later).")] = "5.11.6.108949",
         rt_priority: Annotated[int | None, typer.Option(
-            "--rt-priority", min=0, max=99, help="SCHED_FIFO priority for the tick loop "
+            "--rt-priority", help="SCHED_FIFO priority for the tick loop "
             "(needs root or CAP_SYS_NICE; 0 = normal scheduling). Default: 10 if "
             "permitted, else normal, silently.")] = None,
         duration: Annotated[float | None, typer.Option(
-            "--duration", min=0.0, help="Stop after this many seconds (default: run until "
+            "--duration", help="Stop after this many seconds (default: run until "
             "SIGTERM/SIGINT).")] = None,
     ) -> None:
         """Run the URSim-free UR5e mock controller that the unmodified ur-rtde talks to."""
@@ -57,12 +64,15 @@ def register(app: typer.Typer) -> None:
         try:
             ipaddress.ip_address(address)
         except ValueError:
-            raise typer.BadParameter(f"{address!r} is not an IP address",
-                                     param_hint="--address") from None
+            raise MockOptionError(f"--address {address!r} is not an IP address") from None
         try:
             version = ControllerVersion.parse(controller_version)
         except ValueError as e:
-            raise typer.BadParameter(str(e), param_hint="--controller-version") from None
+            raise MockOptionError(f"--controller-version: {e}") from None
+        if rt_priority is not None and not 0 <= rt_priority <= 99:
+            raise MockOptionError(f"--rt-priority {rt_priority}: allowed 0..99 (0 = off)")
+        if duration is not None and not duration > 0:
+            raise MockOptionError(f"--duration {duration}: must be > 0 seconds")
         config = MockConfig(address=address, q0_rad=_parse_q0(q0), trace_path=trace,
                             stats_path=stats, version=version, rt_priority=rt_priority)
         report = serve(config, duration_s=duration)

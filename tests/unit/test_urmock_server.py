@@ -297,3 +297,28 @@ def test_dashboard_answers_what_ur_rtde_and_operators_ask(mock):
         assert json.loads(ask("urmock stats"))["address"] == mock.address
         assert ask("quit") == "Disconnected"
         assert f.readline() == b""  # closed
+
+
+def test_upper_range_registers(mock):
+    flags = (rtde_control.RTDEControlInterface.FLAG_UPLOAD_SCRIPT
+             | rtde_control.RTDEControlInterface.FLAG_UPPER_RANGE_REGISTERS)
+    c = rtde_control.RTDEControlInterface(mock.address, -1.0, flags)
+    r = rtde_receive.RTDEReceiveInterface(mock.address, -1.0, [], False, True)
+    try:
+        assert c.speedJ([0.15] * 6, 5.0, 0.002)
+        wait_until(lambda: r.getActualQd() == [0.15] * 6, 2.0, "moving via registers 24+")
+        assert c.speedStop(5.0)
+        assert c.setWatchdog(5.0)
+        c.stopScript()
+    finally:
+        c.disconnect()
+        r.disconnect()
+    assert "register offset 24" in mock.log_path.read_text()
+
+
+def test_sigint_is_a_clean_exit_too(mock):
+    import signal
+
+    mock._proc.send_signal(signal.SIGINT)
+    assert mock._proc.wait(5) == 0
+    assert json.loads(mock.stats_path.read_text())["final"] is True

@@ -241,6 +241,7 @@ class MockServer:
                     break
                 self._between_ticks()
         finally:
+            gc.unfreeze()
             gc.enable()
             report = self._finish()
         return report
