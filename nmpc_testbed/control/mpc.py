@@ -116,8 +116,8 @@ class CondensedQp:
     """The per-joint QP in the inputs only (identical for every joint).
 
     Predictions: X = phi @ x0 + gamma @ U, X = (q_1, qd_1, ..., q_N, qd_N).
-    Cost (up to a constant): 0.5 U^T hessian U + f^T U with
-    f = gamma^T Qbar (phi x0 - r) scaled like the hessian (hessian = gamma^T Qbar gamma + Qu I).
+    Cost, halved and up to a constant: 0.5 U^T hessian U + f^T U with
+    hessian = gamma^T Qbar gamma + Qu I and f = gamma^T Qbar (phi x0 - r).
     Constraints: |U| <= u_max, |X| <= x_bound (interleaved angle/velocity bounds).
     """
 
@@ -128,18 +128,6 @@ class CondensedQp:
     hessian: np.ndarray  # (N, N)
     u_max: float
     x_bound: np.ndarray  # (2N,)
-
-    def linear_term(self, x0: np.ndarray, r: np.ndarray) -> np.ndarray:
-        """f for one joint: x0 (2,), r (2N,)."""
-        e = self.phi @ x0 - r
-        qe = self.state_weight @ e if self.state_weight.ndim == 2 else self.state_weight * e
-        return self.gamma.T @ qe
-
-    def cost(self, x0: np.ndarray, r: np.ndarray, u: np.ndarray) -> float:
-        """The paper's J for one joint (with the constant), for checking solutions."""
-        e = self.phi @ x0 + self.gamma @ u - r
-        qe = self.state_weight @ e if self.state_weight.ndim == 2 else self.state_weight * e
-        return float(e @ qe + self.input_weight * (u @ u))
 
 
 def _prediction_matrices(dm: DiscreteModel, horizon: int) -> tuple[np.ndarray, np.ndarray]:

@@ -252,6 +252,8 @@ def test_infeasible_state_falls_back_shifted_then_gain(solver: str, daqp: Mpc, o
         assert np.all(np.isfinite(s.u_sequence)) and np.all(np.abs(s.u_sequence) <= 4.0)
 
 
+# inf * 0 in the step's product is how the bad value is spotted; numpy says so.
+@pytest.mark.filterwarnings("ignore:invalid value encountered in matmul:RuntimeWarning")
 @pytest.mark.parametrize("solver", ["daqp", "osqp"])
 @pytest.mark.parametrize("where", ["x0-angle", "x0-velocity", "ref-row0", "ref-last", "time"])
 @pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
