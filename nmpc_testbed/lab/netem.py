@@ -133,6 +133,7 @@ def netem_options(imp: Impairment, seed: int | None = None) -> NetemOptions:
         ge = (prob_to_u32(loss.p), prob_to_u32(loss.r), prob_to_u32(1.0 - loss.one_minus_h),
               prob_to_u32(loss.one_minus_k))
     reorder = prob_to_u32(imp.reorder)
+    corrupt = prob_to_u32(imp.corrupt)
     jitter_ns = round(imp.jitter_s * 1e9)
     return NetemOptions(
         latency_ns=round(imp.delay_s * 1e9),
@@ -147,8 +148,8 @@ def netem_options(imp: Impairment, seed: int | None = None) -> NetemOptions:
         dup_corr=prob_to_u32(imp.duplicate_correlation),
         reorder=reorder,
         reorder_corr=prob_to_u32(imp.reorder_correlation) if reorder else 0,
-        corrupt=prob_to_u32(imp.corrupt),
-        corrupt_corr=prob_to_u32(imp.corrupt_correlation) if imp.corrupt else 0,
+        corrupt=corrupt,
+        corrupt_corr=prob_to_u32(imp.corrupt_correlation) if corrupt else 0,
         rate_bytes_s=round(imp.rate_bit_s / 8.0) if imp.rate_bit_s else 0,
         gimodel=gi,
         gemodel=ge,
@@ -342,12 +343,13 @@ _GONE = (errno.ENOENT, errno.ENODEV, errno.EINVAL)
 
 @contextmanager
 def _switch(ports: Ports) -> Iterator[Any]:
-    from pyroute2 import IPRoute
+    from nmpc_testbed.lab.netns import iproute
 
-    if not Path("/run/netns", ports.switch_netns).exists():
+    try:
+        ipr = iproute(ports.switch_netns)
+    except FileNotFoundError:
         raise LabError(f"testbed {ports.testbed!r}: namespace {ports.switch_netns} is gone "
-                       f"(run `nmpc-testbed down --name {ports.testbed}` and `up` again)")
-    ipr = IPRoute(netns=ports.switch_netns, flags=0)
+                       f"(run `nmpc-testbed down --name {ports.testbed}` and `up` again)") from None
     try:
         yield ipr
     finally:
@@ -355,8 +357,13 @@ def _switch(ports: Ports) -> Iterator[Any]:
 
 
 def _index(ipr: Any, ifname: str) -> int | None:
-    found = ipr.link_lookup(ifname=ifname)
-    return found[0] if found else None
+    """An interface's index, or None (one RTM_GETLINK rather than a dump)."""
+    try:
+        return ipr.link("get", ifname=ifname)[0]["index"]
+    except Exception as e:
+        if _errno_of(e) in (errno.ENODEV, errno.ENOENT):
+            return None
+        raise
 
 
 def _root_qdisc(ipr: Any, index: int) -> Any | None:

@@ -1,11 +1,15 @@
 """Network namespaces: create, remove, look inside, and run code or commands in them.
 
-Named namespaces are the iproute2 kind (a bind mount under /run/netns), made and
-removed with pyroute2, so ``ip netns`` sees them too. Three ways to run something in
-a namespace:
+Named namespaces are the iproute2 kind (a bind mount under /run/netns, on a shared
+mount so other mount namespaces see them), so ``ip netns`` sees them too. They are
+made without forking: the calling thread unshares, the new namespace is bound to its
+name, the thread returns home (``setns``), all in ``create_netns``. Netlink sockets for
+a namespace are opened the same way (``iproute``): a socket belongs to the namespace
+it was created in, whatever thread uses it later. Ways to run something in a
+namespace:
 
-- ``run_in_netns(netns, argv)``: a command, as ``ip netns exec`` runs it (its own view
-  of /sys as well), returned as a ``subprocess.Popen``;
+- ``run_in_netns(netns, argv)``: a command, like ``ip netns exec`` (but without a
+  private /sys), returned as a ``subprocess.Popen``;
 - ``call_in_netns(netns, fn, *args)``: a Python function in a forked child, for the
   few things only a process inside can do (its sysctls); the result comes back;
 - ``call_in_scratch_netns(fn, *args)``: the same in a brand-new, unnamed namespace that
@@ -14,22 +18,24 @@ a namespace:
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
-import errno
 import os
 import pickle
 import signal
+import socket
 import subprocess
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
 NETNS_DIR = Path("/run/netns")
-CLONE_NEWNS = 0x00020000
 CLONE_NEWNET = 0x40000000
+_MS_BIND = 0x1000
 _MS_REC = 0x4000
-_MS_SLAVE = 1 << 19
+_MS_SHARED = 1 << 20
 _MNT_DETACH = 2
+_NETLINK_ROUTE = 0
 
 T = TypeVar("T")
 
@@ -53,13 +59,90 @@ def list_netns() -> list[str]:
         return []
 
 
-def create_netns(name: str) -> None:
-    """Create a named namespace; FileExistsError if the name is taken."""
-    from pyroute2 import netns
+def _share_netns_dir(libc: ctypes.CDLL) -> None:
+    """Make /run/netns a shared mount point (as ``ip netns add`` does), once."""
+    NETNS_DIR.mkdir(parents=True, exist_ok=True)
+    d = str(NETNS_DIR).encode()
+    if libc.mount(b"", d, b"none", _MS_SHARED | _MS_REC, None) == 0:
+        return
+    # Not a mount point yet: bind it onto itself, then share it.
+    if libc.mount(d, d, b"none", _MS_BIND | _MS_REC, None) != 0 or \
+            libc.mount(b"", d, b"none", _MS_SHARED | _MS_REC, None) != 0:
+        raise OSError(ctypes.get_errno(), f"cannot make {NETNS_DIR} a shared mount")
 
-    if netns_exists(name):
-        raise FileExistsError(errno.EEXIST, "network namespace exists", name)
-    netns.create(name)
+
+def create_netns(name: str, sysctls: Mapping[str, str] | None = None) -> None:
+    """Create a named namespace and set ``sysctls`` in it; FileExistsError if taken.
+
+    A sysctl whose key does not exist in the new namespace (IPv6 not built) is skipped.
+    """
+    libc = _libc()
+    _share_netns_dir(libc)
+    path = netns_path(name)
+    os.close(os.open(path, os.O_RDONLY | os.O_CREAT | os.O_EXCL, 0))
+    home = os.open("/proc/thread-self/ns/net", os.O_RDONLY | os.O_CLOEXEC)
+    try:
+        if libc.unshare(CLONE_NEWNET) != 0:
+            raise OSError(ctypes.get_errno(), f"cannot create network namespace {name}")
+        try:
+            if libc.mount(b"/proc/thread-self/ns/net", str(path).encode(), b"none",
+                          _MS_BIND, None) != 0:
+                raise OSError(ctypes.get_errno(), f"cannot bind network namespace {name}")
+            for key, value in (sysctls or {}).items():
+                with contextlib.suppress(FileNotFoundError):
+                    write_sysctl(key, value)
+        finally:
+            _go_home(libc, home)
+    except BaseException:
+        libc.umount2(str(path).encode(), _MNT_DETACH)
+        path.unlink(missing_ok=True)
+        raise
+    finally:
+        os.close(home)
+
+
+def _go_home(libc: ctypes.CDLL, home_fd: int) -> None:
+    if libc.setns(home_fd, CLONE_NEWNET) != 0:
+        # This thread would go on working in the wrong namespace: never continue.
+        os.write(2, b"nmpc-testbed: cannot return to the original network namespace\n")
+        os._exit(70)
+
+
+@contextlib.contextmanager
+def entered(name: str) -> Iterator[None]:
+    """This thread inside the named namespace for the block, then back home.
+
+    Only for making things that stay bound to the namespace (sockets); other threads
+    of the process are not affected.
+    """
+    libc = _libc()
+    target = os.open(netns_path(name), os.O_RDONLY | os.O_CLOEXEC)
+    home = os.open("/proc/thread-self/ns/net", os.O_RDONLY | os.O_CLOEXEC)
+    try:
+        if libc.setns(target, CLONE_NEWNET) != 0:
+            raise OSError(ctypes.get_errno(), f"cannot enter network namespace {name}")
+        try:
+            yield
+        finally:
+            _go_home(libc, home)
+    finally:
+        os.close(target)
+        os.close(home)
+
+
+def iproute(name: str | None = None) -> Any:
+    """A pyroute2 ``IPRoute`` on a netlink socket inside the named namespace.
+
+    ``None``: this process's own namespace. FileNotFoundError if the name does not
+    exist (never creates one, unlike ``IPRoute(netns=...)``, which also forks).
+    """
+    from pyroute2 import IPRoute
+
+    if name is None:
+        return IPRoute()
+    with entered(name):
+        sock = socket.socket(socket.AF_NETLINK, socket.SOCK_DGRAM, _NETLINK_ROUTE)
+    return IPRoute(fileno=sock.detach())
 
 
 def remove_netns(name: str) -> bool:
@@ -93,16 +176,28 @@ def netns_inode(name: str) -> int | None:
 
 
 def current_netns_name() -> str | None:
-    """The name under /run/netns of the namespace this process is in, or None."""
-    me = os.stat("/proc/self/ns/net")
-    init = _stat_or_none("/proc/1/ns/net")
-    if init is not None and (init.st_dev, init.st_ino) == (me.st_dev, me.st_ino):
-        return None
+    """The name under /run/netns of the namespace this thread is in, or None."""
+    me = os.stat("/proc/thread-self/ns/net")
     for name in list_netns():
         st = _stat_or_none(str(netns_path(name)))
         if st is not None and (st.st_dev, st.st_ino) == (me.st_dev, me.st_ino):
             return name
     return None
+
+
+def name_current_netns(name: str) -> None:
+    """Give this thread's namespace a name under /run/netns (``ip netns attach``).
+
+    ``remove_netns`` takes the name away again; the namespace lives on, as before.
+    """
+    libc = _libc()
+    _share_netns_dir(libc)
+    path = netns_path(name)
+    os.close(os.open(path, os.O_RDONLY | os.O_CREAT | os.O_EXCL, 0))
+    if libc.mount(b"/proc/thread-self/ns/net", str(path).encode(), b"none", _MS_BIND, None) != 0:
+        err = ctypes.get_errno()
+        path.unlink(missing_ok=True)
+        raise OSError(err, f"cannot name the current network namespace {name}")
 
 
 def _stat_or_none(path: str) -> os.stat_result | None:
@@ -131,10 +226,14 @@ def pids_in_netns(name: str) -> list[int]:
 
 
 class _Enter:
-    """The child side of ``run_in_netns``: enter the namespace like ``ip netns exec``.
+    """The child side of ``run_in_netns``: enter the namespace between fork and exec.
 
-    Runs between fork and exec, so it only makes system calls on what the parent
-    prepared (an open namespace fd, the libc handle).
+    Only a system call on what the parent prepared (an open namespace fd, the libc
+    handle). Unlike ``ip netns exec`` it keeps the mount namespace: a command that
+    makes namespaces itself (``nmpc-testbed up`` run on a lab machine's own namespace)
+    must be seen by everyone, and a private mount namespace would hide them. So /sys
+    shows the interfaces of the namespace the caller is in; use netlink (``ip``) to
+    look at the host's.
     """
 
     def __init__(self, fd: int, libc: ctypes.CDLL) -> None:
@@ -143,12 +242,6 @@ class _Enter:
     def __call__(self) -> None:
         if self.libc.setns(self.fd, CLONE_NEWNET) != 0:
             raise OSError(ctypes.get_errno(), "setns failed")
-        # A private mount namespace with a fresh /sys, so /sys/class/net shows this
-        # namespace's interfaces. Not essential: without it only /sys is the host's.
-        if self.libc.unshare(CLONE_NEWNS) == 0:
-            self.libc.mount(b"none", b"/", None, _MS_REC | _MS_SLAVE, None)
-            self.libc.umount2(b"/sys", _MNT_DETACH)
-            self.libc.mount(b"sysfs", b"/sys", b"sysfs", 0, None)
 
 
 def run_in_netns(netns: str, argv: Sequence[str], **popen_kwargs: Any) -> subprocess.Popen:
@@ -232,5 +325,5 @@ def call_in_scratch_netns(fn: Callable[..., T], *args: Any) -> T:
 
 
 def write_sysctl(key: str, value: str) -> None:
-    """Write ``/proc/sys/<key>`` (dots as slashes) in the calling process's namespace."""
+    """Write ``/proc/sys/<key>`` (dots as slashes) in the calling thread's namespace."""
     Path("/proc/sys", *key.split(".")).write_text(value)

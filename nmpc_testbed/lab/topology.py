@@ -86,6 +86,7 @@ IFNAMSIZ = 15  # longest interface name Linux takes (16 bytes with the NUL)
 NAME_RE = r"[a-z][a-z0-9]{0,11}"
 # Suffixes of the testbed's own objects, which a host name must not take.
 RESERVED_HOSTS = {"sw": "the switch namespace", "br": "the bridge",
+                  "home": "the name of the namespace a NIC is lent from",
                   "ifbf": "the forward IFB device", "ifbb": "the backward IFB device"}
 STATE_VERSION = 1
 CRASH_ENV = "NMPC_TESTBED_CRASH_AT"
@@ -109,6 +110,11 @@ def host_netns(name: str, host: str) -> str:
 def port_name(name: str, host: Host) -> str:
     """The bridge port toward a host: its veth end, or its NIC in physical mode."""
     return host.nic or f"{name}-{host.name}"
+
+
+def home_netns(name: str) -> str:
+    """The name a physical-mode testbed gives the namespace its NICs come from."""
+    return f"{name}-home"
 
 
 def ifb_name(name: str, direction: str) -> str:
@@ -296,9 +302,9 @@ class _StateFile:
 
     def save(self) -> None:
         tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
+        text = json.dumps(self.data, indent=1) + "\n"
         with open(tmp, "w") as f:
-            json.dump(self.data, f, indent=2)
-            f.write("\n")
+            f.write(text)
             f.flush()
             os.fsync(f.fileno())
         os.replace(tmp, self.path)
@@ -398,6 +404,9 @@ def _locked(name: str, state_dir: Path = STATE_DIR, wait_s: float = LOCK_WAIT_S
     try:
         yield
     finally:
+        # No testbed of this name (a refused `up`, a finished `down`): no lock file either.
+        if not state_path(name, state_dir).exists():
+            path.unlink(missing_ok=True)
         os.close(fd)
 
 
@@ -420,23 +429,22 @@ _GONE = (errno.ENOENT, errno.ENODEV, errno.ESRCH)
 
 
 def _iproute(netns: str | None) -> Any:
-    from pyroute2 import IPRoute
-
-    if netns is None:
-        return IPRoute()
-    return IPRoute(netns=netns, flags=0)
+    return ns.iproute(netns)
 
 
 def _lookup(ipr: Any, ifname: str) -> int | None:
-    found = ipr.link_lookup(ifname=ifname)
-    return found[0] if found else None
+    """The index of an interface, or None (one RTM_GETLINK, not a dump of all links)."""
+    try:
+        return ipr.link("get", ifname=ifname)[0]["index"]
+    except Exception as e:
+        if _errno_of(e) in _GONE:
+            return None
+        raise
 
 
-def _quiet_ipv6() -> None:
-    """In a fresh namespace: no IPv6 (no RS/MLD/DAD packets crossing the shaped ports)."""
-    for key in ("net.ipv6.conf.all.disable_ipv6", "net.ipv6.conf.default.disable_ipv6"):
-        with contextlib.suppress(FileNotFoundError):
-            ns.write_sysctl(key, "1")
+# In every namespace the testbed makes: no IPv6, so no router solicitations, MLD
+# reports or DAD probes cross the shaped ports.
+IPV6_OFF = {"net.ipv6.conf.all.disable_ipv6": "1", "net.ipv6.conf.default.disable_ipv6": "1"}
 
 
 def _nic_snapshot(ipr: Any, ifname: str) -> dict[str, Any]:
@@ -459,9 +467,8 @@ def _nic_snapshot(ipr: Any, ifname: str) -> dict[str, Any]:
             "addresses": addrs, "routes": routes}
 
 
-def _open_netns_fd(netns: str | None) -> int:
-    path = "/proc/1/ns/net" if netns is None else str(ns.netns_path(netns))
-    return os.open(path, os.O_RDONLY | os.O_CLOEXEC)
+def _open_netns_fd(netns: str) -> int:
+    return os.open(ns.netns_path(netns), os.O_RDONLY | os.O_CLOEXEC)
 
 
 # --------------------------------------------------------------------------- building
@@ -510,9 +517,9 @@ def plan(topology: Topology, profile: Profile, name: str = DEFAULT_NAME,
     origin = ns.current_netns_name()
     nics: dict[str, dict[str, Any]] = {}
     if any(h.nic for h in topology.hosts):
-        if origin is None and not _in_init_netns():
-            raise LabError("physical mode: run `up` from the host's own network namespace "
-                           "or a named one (the NIC must be given back to it)")
+        # `down` must find this namespace again to give the NICs back: by its name, or by
+        # one the testbed gives it for the while (``home_netns``).
+        origin = origin or home_netns(name)
         with _iproute(None) as ipr:
             for i, h in enumerate(topology.hosts):
                 if not h.nic:
@@ -552,14 +559,6 @@ def plan(topology: Topology, profile: Profile, name: str = DEFAULT_NAME,
                 origin, nics, tuple(lines))
 
 
-def _in_init_netns() -> bool:
-    try:
-        a, b = os.stat("/proc/self/ns/net"), os.stat("/proc/1/ns/net")
-    except OSError:
-        return False
-    return (a.st_dev, a.st_ino) == (b.st_dev, b.st_ino)
-
-
 def build(topology: Topology, profile: Profile, name: str = DEFAULT_NAME,
           engine: str = "auto", replace_existing: bool = False,
           state_dir: Path = STATE_DIR) -> TestbedState:
@@ -582,8 +581,11 @@ def build(topology: Topology, profile: Profile, name: str = DEFAULT_NAME,
                                "first, or use --replace")
             _teardown_locked(name, state_dir)
         p = plan(topology, profile, name, engine, state_dir)
-        for netns_name in [switch_netns(name)] + [host_netns(name, h.name)
-                                                  for h in topology.hosts if not h.nic]:
+        ours = [switch_netns(name)] + [host_netns(name, h.name)
+                                       for h in topology.hosts if not h.nic]
+        if p.origin_netns == home_netns(name):
+            ours.append(home_netns(name))
+        for netns_name in ours:
             if ns.netns_exists(netns_name):
                 raise LabError(f"namespace {netns_name} exists but no state file of testbed "
                                f"{name!r} records it (made by something else?); remove it "
@@ -665,13 +667,12 @@ def _make_netns(state: _StateFile, steps: _Steps, netns_name: str) -> None:
     obj = {"kind": "netns", "name": netns_name}
     _record(state, steps, obj)
     try:
-        ns.create_netns(netns_name)
+        ns.create_netns(netns_name, IPV6_OFF)
     except FileExistsError:
         state.forget(obj)
         raise LabError(f"namespace {netns_name} appeared while building (made by something "
                        "else?); not touching it") from None
     steps.tick()
-    ns.call_in_netns(netns_name, _quiet_ipv6)
 
 
 def _make_host(state: _StateFile, steps: _Steps, sw_ipr: Any, br_index: int, name: str,
@@ -699,6 +700,10 @@ def _make_host(state: _StateFile, steps: _Steps, sw_ipr: Any, br_index: int, nam
 
 def _lend_nic(state: _StateFile, steps: _Steps, sw_ipr: Any, sw: str, br_index: int,
               h: Host, p: Plan) -> None:
+    if p.origin_netns == home_netns(p.name) and not ns.netns_exists(p.origin_netns):
+        _record(state, steps, {"kind": "home", "name": p.origin_netns})
+        ns.name_current_netns(p.origin_netns)
+        steps.tick()
     obj = {"kind": "nic", "ifname": h.nic, "origin_netns": p.origin_netns, **p.nics[h.name]}
     _record(state, steps, obj)
     fd = _open_netns_fd(sw)
@@ -763,7 +768,6 @@ def _teardown_locked(name: str, state_dir: Path) -> Teardown:
     if not path.exists():
         with contextlib.suppress(FileNotFoundError):
             shutil.rmtree(engine_dir(name, state_dir))
-        lock_path(name, state_dir).unlink(missing_ok=True)
         return Teardown(name, already_gone=(f"testbed {name} (no state file)",))
     data = _read_state(path)
     data["status"] = "removing"
@@ -795,8 +799,6 @@ def _teardown_locked(name: str, state_dir: Path) -> Teardown:
     path.unlink(missing_ok=True)
     with contextlib.suppress(FileNotFoundError):
         shutil.rmtree(engine_dir(name, state_dir))
-    # Still held by us; waiters notice the file is gone and take a new one.
-    lock_path(name, state_dir).unlink(missing_ok=True)
     return Teardown(name, tuple(removed), tuple(gone), ())
 
 
@@ -810,6 +812,8 @@ def _describe(obj: Mapping[str, Any]) -> str:
         return f"NIC {obj.get('ifname')} (back to {obj.get('origin_netns') or 'the host namespace'})"
     if kind == "engine":
         return f"engine {obj.get('name')}"
+    if kind == "home":
+        return f"name {obj.get('name')} of the namespace NICs were lent from"
     return f"unknown object {dict(obj)!r}"
 
 
@@ -845,14 +849,17 @@ def _remove_object(obj: Mapping[str, Any], ports: Ports | None, warnings: list[s
         return ns.remove_netns(netns_name)
     if kind == "nic":
         return _give_back_nic(obj, ports, warnings)
+    if kind == "home":
+        # Only the name goes; the namespace is where this machine's network lives.
+        return ns.remove_netns(str(obj["name"]))
     raise LabError(f"unknown object kind {kind!r} in the state file")
 
 
 def _give_back_nic(obj: Mapping[str, Any], ports: Ports | None,
                    warnings: list[str]) -> bool:
     ifname = str(obj["ifname"])
-    origin = obj.get("origin_netns")
-    if origin is not None and not ns.netns_exists(origin):
+    origin = str(obj["origin_netns"])
+    if not ns.netns_exists(origin):
         warnings.append(f"NIC {ifname}: its namespace {origin} is gone; cannot give it back")
         return False
     moved = False
