@@ -148,6 +148,79 @@ def run(
     return 0
 
 
+def sweep(
+    experiment: str = _EXPERIMENT,
+    sets: list[str] = typer.Option(None, "--set", "-s", help="KEY=V1,V2,...: a profile key "
+                                   "(forward.delay_ms, backward.loss_pct, ...) or a run setting "
+                                   "(controller, compensation, horizon, solver, dt_ms, watchdog_ms). "
+                                   "Repeat for a grid. Default: the experiment's own grid."),
+    profile: str = _PROFILE, repeats: int = typer.Option(1, "--repeats", "-r", help="Seeds per point."),
+    seed: int = _SEED, duration: float = _DURATION, out: Path = _OUT,
+    mode: str = typer.Option("sim", "--mode", help="sim, or lab (needs root)."),
+    jobs: int = typer.Option(None, "--jobs", "-j", help="Parallel points (sim default: CPU count; "
+                             "lab default 1; lab points in parallel each get a testbed of their own)."),
+    executor: str = typer.Option(None, "--executor", help="local (default) or dask://HOST:PORT."),
+    robot: str = typer.Option("mock", "--robot", help="lab: mock or ur:ADDRESS."),
+    engine: str = typer.Option("auto", "--engine", help="lab: auto, netem or userspace."),
+    as_json: bool = _JSON,
+) -> int:
+    """A grid over any profile or run setting, repeated with seeds; resumable; one table."""
+    from rich.progress import Progress
+
+    from nmpc_testbed.experiments import catalog
+    from nmpc_testbed.experiments.sweep import (
+        aggregate,
+        grid_cases,
+        parse_sets,
+        run_cases,
+        write_table,
+    )
+    from nmpc_testbed.nodes.settings import LoopSettings
+    from nmpc_testbed.profiles import load_profile
+
+    if mode not in ("sim", "lab"):
+        raise typer.BadParameter(f"{mode!r}: expected sim or lab", param_hint="--mode")
+    exp = catalog.experiment(experiment)
+    base_profile = load_profile(profile) if profile else catalog.EMPTY_PROFILE
+    grid = parse_sets(sets or [])
+    if grid:
+        cases = grid_cases(exp, grid, base_profile=base_profile, base=LoopSettings(),
+                           repeats=repeats, seed=seed, duration_s=duration)
+        keys = list(grid)
+    else:
+        cases = catalog.cases(exp, base_profile=base_profile if profile else None, seed=seed,
+                              repeats=repeats if repeats > 1 else None, duration_s=duration)
+        keys = sorted({k for c in cases for k in c.labels if k != "seed"})
+    out = out or _default_out(f"sweep-{experiment}", mode)
+    with Progress(transient=True) as bar:
+        task = bar.add_task(f"sweep {experiment} ({mode})", total=len(cases))
+        rows = run_cases(cases, out, mode=mode, jobs=jobs, executor=executor,
+                         lab={"robot": robot, "engine": engine},
+                         progress=lambda _r: bar.advance(task))
+    table = write_table(out, "results", rows)
+    agg = aggregate(rows, keys)
+    write_table(out, "aggregate", agg)
+    resumed = sum(1 for r in rows if r.get("resumed"))
+    if as_json:
+        print_json({"out": str(out), "tables": [str(p) for p in table], "aggregate": agg,
+                    "resumed": resumed, "ran": len(rows) - resumed})
+    else:
+        from rich.console import Console
+        from rich.table import Table
+
+        t = Table(title=f"sweep {experiment} ({mode}): mean over seeds, 95 % CI")
+        for k in keys + ["n", "ISE [rad²]", "RSS [rad²]", "RSS 95 % CI"]:
+            t.add_column(k)
+        for a in agg:
+            t.add_row(*[str(a.get(k)) for k in keys], str(a["n"]), f"{a.get('ise_rad2_mean', float('nan')):.4g}",
+                      f"{a.get('rss_rad2_mean', float('nan')):.4g}",
+                      f"{a.get('rss_rad2_ci95_low', float('nan')):.3g}..{a.get('rss_rad2_ci95_high', float('nan')):.3g}")
+        Console().print(t)
+        typer.echo(f"{len(rows) - resumed} points run, {resumed} already done; tables: "
+                   + ", ".join(str(p) for p in table))
+    return 0
+
+
 def _settings_text(cases) -> str:
     s = cases[0].settings
     return f"dt = {s.dt_s * 1e3:g} ms, watchdog {s.watchdog_s * 1e3:g} ms, solver {s.solver}, {cases[0].duration_s:g} s"
@@ -228,4 +301,5 @@ def report(
 def register(app: typer.Typer) -> None:
     app.command()(sim)
     app.command()(run)
+    app.command()(sweep)
     app.command()(report)
