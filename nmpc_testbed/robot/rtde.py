@@ -42,6 +42,8 @@ DASHBOARD_PORT = 29999
 DEFAULT_WATCHDOG_HZ = 10.0
 DEFAULT_STOP_DECEL_RAD_S2 = 10.0
 READ_RETRIES = 3
+RECONNECT_PROBE_S = 0.25
+SCRIPT_START_TIMEOUT_S = 2.0
 
 
 class RobotConnectionLost(RobotError):
@@ -157,15 +159,15 @@ class RtdeRobot:
         self.reconnects = 0
         self.script_restarts = 0
         self.losses = 0
-        self._connect()
+        self._connect(self.connect_timeout_s)
 
     # ------------------------------------------------------------------ connection
-    def _connect(self) -> None:
+    def _connect(self, timeout_s: float) -> None:
         import rtde_control
         import rtde_receive
 
-        _check_port(self.address, RTDE_PORT, self.connect_timeout_s)
-        _check_port(self.address, DASHBOARD_PORT, self.connect_timeout_s)
+        _check_port(self.address, RTDE_PORT, timeout_s)
+        _check_port(self.address, DASHBOARD_PORT, timeout_s)
         try:
             self._receive = rtde_receive.RTDEReceiveInterface(self.address)
         except RuntimeError as e:
@@ -179,7 +181,10 @@ class RtdeRobot:
             raise RobotError(f"robot at {self.address}: RTDE control interface failed: {e}. "
                              "On a real UR: is it powered on, brakes released, in remote "
                              "control, and is no other program running?") from e
-        self._control.setWatchdog(self.watchdog_hz)
+        if not self._control.setWatchdog(self.watchdog_hz):
+            self._retire()
+            raise RobotError(f"robot at {self.address}: setWatchdog refused (is the control "
+                             "script running on the robot?)")
         self._last_write_s = time.monotonic()  # setWatchdog wrote the watched register
 
     def _retire(self) -> None:
@@ -208,7 +213,8 @@ class RtdeRobot:
                                           "next reconnect attempt in "
                                           f"{self._next_attempt_s - now:.2f} s")
             try:
-                self._connect()
+                # Short probes: an attempt inside the plant's tick must not block it long.
+                self._connect(min(self.connect_timeout_s, RECONNECT_PROBE_S))
             except RobotError as e:
                 self._retire()
                 self._next_attempt_s = time.monotonic() + self.reconnect_interval_s
@@ -220,21 +226,36 @@ class RtdeRobot:
         if not (self._receive.isConnected() and self._control.isConnected()):
             raise self._lose("connection lost")
         if not self._control.isProgramRunning():
-            # Watchdog expiry or a stop on the robot ended the control script: upload
-            # it again (ur-rtde does it on request); the robot stopped with the program.
-            try:
-                restarted = self._control.reuploadScript()
-            except RuntimeError:
-                restarted = False
-            if not restarted:
-                raise self._lose("control script stopped and could not be restarted")
-            self.script_restarts += 1
-            self._control.setWatchdog(self.watchdog_hz)
-            self._last_write_s = time.monotonic()
-            self._speed_stop()
+            # Watchdog expiry or a stop on the robot ended the control script (and so
+            # stopped the robot): upload it again and stop explicitly before going on.
+            self._restart_script()
             raise RobotConnectionLost(f"robot at {self.address}: the control script had "
                                       "stopped (watchdog expired or a stop on the robot); "
                                       "restarted it, robot stopped")
+
+    def _restart_script(self) -> None:
+        c = self._control
+        try:
+            # The kick writes 0 to the command register: the new script must not find
+            # the last speedJ there and run it again.
+            c.kickWatchdog()
+            uploaded = c.reuploadScript()
+        except RuntimeError:
+            uploaded = False
+        if not uploaded:
+            raise self._lose("control script stopped and could not be uploaded again")
+        # reuploadScript returns before the program runs; commands sent earlier are lost.
+        deadline = time.monotonic() + SCRIPT_START_TIMEOUT_S
+        while not c.isProgramRunning():
+            if time.monotonic() > deadline:
+                raise self._lose(f"control script not running {SCRIPT_START_TIMEOUT_S:g} s "
+                                 "after uploading it again")
+            time.sleep(0.002)
+        self.script_restarts += 1
+        if not c.setWatchdog(self.watchdog_hz):
+            raise self._lose("setWatchdog refused after restarting the control script")
+        self._last_write_s = time.monotonic()
+        self._speed_stop()
 
     # ------------------------------------------------------------------ Robot
     def read_state(self) -> JointState:

@@ -140,10 +140,14 @@ def test_a_silent_plant_is_stopped_by_the_watchdog(mock, robot):
     robot.command_speed(np.full(6, 0.3), 5.0, 0.002)
     wait_until(lambda: mock.query_stats()["runtime_state"] != 2, 3.0, "watchdog fired")
     assert mock.query_stats()["program_ends"] == {"watchdog": 1}
-    # the adapter notices, restarts the control script, and the robot is stopped
+    # the adapter notices (once its stream shows it), restarts the control script, and
+    # the robot is stopped
     with pytest.raises(RobotConnectionLost, match="control script had stopped"):
-        robot.read_state()
+        wait_until(lambda: robot.read_state() is None, 2.0)
     assert robot.status().script_restarts == 1
+    commands = mock.query_stats()["commands"]
+    # the new script was armed again and told to stop (not just uploaded)
+    assert commands["set_watchdog"] == 2 and commands["speed_stop"] == 1
     wait_until(lambda: not robot.read_state().qd_rad_s.any(), 2.0, "standing still")
     robot.command_speed(np.full(6, 0.1), 5.0, 0.002)
     wait_until(lambda: np.allclose(robot.read_state().qd_rad_s, 0.1), 2.0, "moves again")

@@ -170,6 +170,7 @@ class UrController:
         names_t = tuple(names)
 
         def write(flat: tuple) -> None:
+            regs.input_generation += 1
             for table, index, at in plan:
                 table[index] = flat[at]
             for first, at in words:

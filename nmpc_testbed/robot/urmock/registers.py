@@ -33,6 +33,7 @@ class Registers:
     output_int: list[int] = field(default_factory=_ints)
     output_double: list[float] = field(default_factory=_doubles)
     output_bit: list[bool] = field(default_factory=_bits)
+    input_generation: int = 0  # counts client writes: "has anything changed since?"
 
 
 def bits_word(bits: list[bool], first: int) -> int:

@@ -214,6 +214,7 @@ class ControlScript:
     watchdog: Watchdog | None = None
     history: deque = field(default_factory=lambda: deque(maxlen=HISTORY_TICKS))
     now_tick: int = 0
+    last_realtime: tuple[int, int] = (-1, -1)
 
     # --- register helpers (offset applied)
     def _in_int(self, i: int) -> int:
@@ -261,8 +262,13 @@ class ControlScript:
             return None  # still inside a blocking command; finish() answers when done
         cmd = self._in_int(0)
         if cmd in REALTIME_COMMANDS:
-            self.commands[command_name(cmd)] += 1
-            self._process(cmd)
+            # The script re-runs a realtime command every cycle while the register holds
+            # it; with unchanged inputs that changes nothing, so only new writes run.
+            key = (cmd, self.registers.input_generation)
+            if key != self.last_realtime:
+                self.last_realtime = key
+                self.commands[command_name(cmd)] += 1
+                self._process(cmd)
             self._out_int(0, SIGNAL_READY)
         elif cmd == CommandId.NO_CMD:
             self.executing = False
