@@ -49,6 +49,9 @@ class Watcher(threading.Thread):
             self.error = e
 
     def check(self) -> None:
+        deadline = time.monotonic() + 3
+        while len(self.stamps) <= 50 and self.error is None and time.monotonic() < deadline:
+            time.sleep(0.01)  # a stream long enough to say something
         self._done.set()
         self.join(5)
         self.client.close()
@@ -196,3 +199,33 @@ def test_more_connections_than_allowed_are_refused(mock, watcher):
         s.close()
     watcher.check()
     assert mock.query_stats()["clients"]["dashboard_refused"] >= 30 - 16
+
+
+def test_oversized_setups_are_refused(mock, watcher):
+    with RtdeClient(mock.address) as c:
+        assert c.negotiate()
+        # 30,000 unknown names: the types answer alone would not fit in a package
+        assert c.request(PackageType.SETUP_INPUTS, b",".join([b"x"] * 30000)) == b"\x00"
+        # 1,500 6-vectors: 72 kB per data package, more than RTDE can carry
+        body = c.request(PackageType.SETUP_OUTPUTS,
+                         struct.pack(">d", 500.0) + b",".join([b"actual_q"] * 1500))
+        assert body[0] == 0
+        assert c.setup_outputs(["timestamp", "actual_q"]).recipe_id == 1  # still serving
+    watcher.check()
+
+
+def test_non_numbers_in_a_speedj_end_the_program(mock, watcher):
+    import rtde_control
+
+    c = rtde_control.RTDEControlInterface(mock.address)
+    try:
+        c.speedJ([float("nan")] * 6, 1.0, 0.002)
+        deadline = time.monotonic() + 3
+        while mock.query_stats()["runtime_state"] == 2:
+            assert time.monotonic() < deadline, "the program kept running"
+            time.sleep(0.02)
+        ends = mock.query_stats()["program_ends"]
+        assert list(ends) == ["speedJ"]
+    finally:
+        c.disconnect()
+    watcher.check()

@@ -268,7 +268,9 @@ class ControlScript:
             if key != self.last_realtime:
                 self.last_realtime = key
                 self.commands[command_name(cmd)] += 1
-                self._process(cmd)
+                end = self._process(cmd)
+                if end is not None:
+                    return end
             self._out_int(0, SIGNAL_READY)
         elif cmd == CommandId.NO_CMD:
             self.executing = False
@@ -329,12 +331,19 @@ class ControlScript:
     def _process(self, cmd: int) -> ScriptEnd | None:
         c = CommandId
         if cmd == c.SPEEDJ:
+            qd, a = self._in_q(0), self._in_double(6)
+            if not (np.all(np.isfinite(qd)) and math.isfinite(a)):
+                # URScript raises on a non-number: the program ends, the robot stops.
+                return ScriptEnd(f"speedJ: non-finite argument ({qd.tolist()}, a={a})")
             self.motion = Motion.SPEED
-            self.physics.command_speed(self._in_q(0), self._in_double(6))
+            self.physics.command_speed(qd, a)
         elif cmd == c.SERVOJ:
+            q, t = self._in_q(0), self._in_double(8)
+            if not (np.all(np.isfinite(q)) and math.isfinite(t)):
+                return ScriptEnd(f"servoJ: non-finite argument ({q.tolist()}, t={t})")
             self.motion = Motion.SERVO
-            self.servo_target_rad = self._in_q(0)
-            self.servo_time_s = self._in_double(8)
+            self.servo_target_rad = q
+            self.servo_time_s = t
         elif cmd in (c.SPEED_STOP, c.SERVO_STOP, c.STOPJ):
             decel = self._in_double(0)
             if not decel > 0.0 or not math.isfinite(decel):

@@ -35,6 +35,9 @@ from nmpc_testbed.robot.urmock.script import command_name, parse_program
 from nmpc_testbed.robot.urmock.stats import MockReport, TickStats, write_json_atomic
 from nmpc_testbed.robot.urmock.trace import TraceWriter
 from nmpc_testbed.robot.urmock.wire import (
+    HEADER_SIZE,
+    MAX_PACKAGE_SIZE,
+    NOT_FOUND,
     PROTOCOL_VERSION,
     FrameError,
     FrameReader,
@@ -58,6 +61,7 @@ FRAMES_PER_SLICE = 64  # packages handled per connection before the loop checks 
 LINES_PER_SLICE = 32
 MAX_SCRIPT_BYTES = 1 << 20
 MAX_RECIPES = 255  # recipe ids are one byte
+MAX_RECIPE_VARIABLES = 2000  # ur-rtde asks for 58; a data package must fit 64 kB
 GC_EVERY_TICKS = 2500  # collect cyclic garbage between ticks every 5 s (gc is off in the loop)
 _DOUBLE = struct.Struct(">d")
 _U16 = struct.Struct(">H")
@@ -411,12 +415,20 @@ class MockServer:
         self._close(conn, "disconnected")
 
     def _handle_input(self, conn: _Conn) -> None:
-        if conn.kind == "rtde":
-            self._handle_rtde(conn)
-        elif conn.kind == "dashboard":
-            self._handle_dashboard(conn)
-        else:
-            self._handle_script(conn)
+        try:
+            if conn.kind == "rtde":
+                self._handle_rtde(conn)
+            elif conn.kind == "dashboard":
+                self._handle_dashboard(conn)
+            else:
+                self._handle_script(conn)
+        except Exception as e:
+            # Last resort: whatever a client sent, it costs that client its connection,
+            # never the mock (and its other clients) the stream.
+            self.clients[f"{conn.kind}_internal_errors"] += 1
+            self.log(f"{conn.kind} client {conn.peer}: dropped after an internal error: "
+                     f"{type(e).__name__}: {e}")
+            self._close(conn, "internal_error")
 
     # ------------------------------------------------------------------ RTDE
     def _handle_rtde(self, conn: _Conn) -> None:
@@ -437,6 +449,12 @@ class MockServer:
 
     def _reply(self, conn: _Conn, package_type: PackageType, payload: bytes) -> None:
         self._send(conn, encode(package_type, payload))
+
+    def _refuse_setup(self, conn: _Conn, package_type: PackageType, types: bytes) -> None:
+        self.rtde["bad_setups"] += 1
+        # The id 0 says "refused"; the types say why, if they fit in one package.
+        room = MAX_PACKAGE_SIZE - HEADER_SIZE - 1
+        self._reply(conn, package_type, b"\x00" + (types if len(types) <= room else b""))
 
     def _rtde_package(self, conn: _Conn, package_type: int, payload: bytes) -> None:
         t = PackageType
@@ -475,23 +493,29 @@ class MockServer:
         frequency_hz = _DOUBLE.unpack_from(payload)[0]
         setup = resolve_outputs(split_names(payload[_DOUBLE.size:]))
         valid_rate = 0.0 < frequency_hz <= STREAM_HZ
-        if not (setup.ok and valid_rate) or len(conn.outputs) >= MAX_RECIPES:
-            self.rtde["bad_setups"] += 1
-            self.log(f"rtde client {conn.peer}: output setup refused "
-                     f"(frequency {frequency_hz:g} Hz, unknown: "
-                     f"{[n for n, ty in zip(setup.names, setup.types, strict=True) if ty == 'NOT_FOUND']})")
-            self._reply(conn, PackageType.SETUP_OUTPUTS, b"\x00" + setup.types_text())
+        if not (setup.ok and valid_rate and len(setup.names) <= MAX_RECIPE_VARIABLES) or \
+                len(conn.outputs) >= MAX_RECIPES:
+            unknown = [n for n, ty in zip(setup.names, setup.types, strict=True) if ty == NOT_FOUND]
+            self.log(f"rtde client {conn.peer}: output setup refused (frequency "
+                     f"{frequency_hz:g} Hz, {len(setup.names)} variables, unknown: "
+                     f"{', '.join(unknown[:10])}{' ...' if len(unknown) > 10 else ''})")
+            self._refuse_setup(conn, PackageType.SETUP_OUTPUTS, setup.types_text())
             return
         recipe = OutputRecipe.build(len(conn.outputs) + 1, setup,
                                     max(1, round(STREAM_HZ / frequency_hz)))
+        if HEADER_SIZE + 1 + recipe.layout.size > MAX_PACKAGE_SIZE:
+            self.log(f"rtde client {conn.peer}: output setup refused (a package of "
+                     f"{recipe.layout.size} bytes would not fit in one RTDE package)")
+            self._refuse_setup(conn, PackageType.SETUP_OUTPUTS, setup.types_text())
+            return
         conn.outputs.append((recipe, self.controller.packer(recipe.names)))
         self._reply(conn, PackageType.SETUP_OUTPUTS, bytes((recipe.recipe_id,)) + setup.types_text())
 
     def _setup_inputs(self, conn: _Conn, payload: bytes) -> None:
         setup = resolve_inputs(split_names(payload))
-        if not setup.ok or len(conn.inputs) >= MAX_RECIPES:
-            self.rtde["bad_setups"] += 1
-            self._reply(conn, PackageType.SETUP_INPUTS, b"\x00" + setup.types_text())
+        if not setup.ok or len(setup.names) > MAX_RECIPE_VARIABLES or \
+                len(conn.inputs) >= MAX_RECIPES:
+            self._refuse_setup(conn, PackageType.SETUP_INPUTS, setup.types_text())
             return
         recipe = InputRecipe.build(len(conn.inputs) + 1, setup)
         conn.inputs[recipe.recipe_id] = (recipe,
