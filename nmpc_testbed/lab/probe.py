@@ -227,7 +227,8 @@ def run_sender(dst: str, port: int, direction: str, run_id: int, rate_pps: float
 
 
 def run_receiver(bind: str, port: int, run_id: int, out: Path) -> dict:
-    """Record every probe of ``run_id`` arriving on ``bind:port`` until SIGTERM."""
+    """Record every probe of ``run_id`` arriving on ``bind:port`` until SIGTERM (and what
+    is queued by then)."""
     stop = _Stop()
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     _big_buffer(sock, _SO_RCVBUFFORCE, socket.SO_RCVBUF)
@@ -244,12 +245,18 @@ def run_receiver(bind: str, port: int, run_id: int, out: Path) -> dict:
     unpack_from = HEADER.unpack_from
     sol, ipp = socket.SOL_SOCKET, socket.IPPROTO_IP
     _ready()
-    while not stop.requested:
+    draining = False
+    while True:
+        # On SIGTERM, read what is still queued first: a receiver that fell behind must
+        # not count its own backlog as lost.
+        if stop.requested and not draining:
+            draining = True
+            sock.setblocking(False)
         try:
             data, ancdata, _flags, _addr = sock.recvmsg(MAX_PAYLOAD + 64, anc)
-        except TimeoutError:
-            continue
-        except InterruptedError:
+        except (TimeoutError, BlockingIOError, InterruptedError):
+            if draining:
+                break
             continue
         recv_ns = 0
         tos = -1
@@ -367,6 +374,23 @@ def run_capture(ifaces: Sequence[str], ports: Sequence[int], run_id: int, out: P
     cols = [array("q") for _ in range(4)]
     drops = [0 for _ in ifaces]
     foreign = 0
+
+    def take(i: int) -> None:
+        nonlocal foreign
+        _cls, raw, ts = sockets[i].recv_raw(1 << 16)
+        if raw is None or ts is None or len(raw) < 14 + 20 + 8:
+            return
+        ihl = (raw[14] & 0x0F) * 4
+        probe = decode(memoryview(raw)[14 + ihl + 8:], run_id)
+        if probe is None:
+            foreign += 1
+            return
+        direction, seq, _send_ns = probe
+        cols[0].append(i)
+        cols[1].append(direction)
+        cols[2].append(seq)
+        cols[3].append(int(round(ts * 1e9)))
+
     _ready()
     while not stop.requested:
         try:
@@ -374,20 +398,15 @@ def run_capture(ifaces: Sequence[str], ports: Sequence[int], run_id: int, out: P
         except InterruptedError:
             continue
         for fd in ready:
-            i = fd_index[fd]
-            _cls, raw, ts = sockets[i].recv_raw(1 << 16)
-            if raw is None or ts is None or len(raw) < 14 + 20 + 8:
-                continue
-            ihl = (raw[14] & 0x0F) * 4
-            probe = decode(memoryview(raw)[14 + ihl + 8:], run_id)
-            if probe is None:
-                foreign += 1
-                continue
-            direction, seq, _send_ns = probe
-            cols[0].append(i)
-            cols[1].append(direction)
-            cols[2].append(seq)
-            cols[3].append(int(round(ts * 1e9)))
+            take(fd_index[fd])
+    # What is still queued was seen before the stop: record it too.
+    for i, s in enumerate(sockets):
+        s.ins.setblocking(False)
+        while True:
+            try:
+                take(i)
+            except BlockingIOError:
+                break
     for i, s in enumerate(sockets):
         drops[i] = _packet_drops(s.ins)
         s.close()

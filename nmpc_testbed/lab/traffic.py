@@ -271,6 +271,9 @@ class GeneratorReport:
     retransmits: int | None = None
     rtt_ms: float | None = None
     errors: Mapping[str, Any] = field(default_factory=dict)
+    late_mean_s: float | None = None  # UDP: how late sends were against their deadlines
+    late_max_s: float | None = None  # a large value: the sender could not keep up
+    sink_drops: int = 0  # UDP: datagrams the sink's own socket buffer had no room for
 
 
 @dataclass(frozen=True, slots=True)
@@ -356,7 +359,10 @@ def _report(records: Sequence[ProcessRecord], stopped: bool,
             reordered=int(s.get("reordered", 0)),
             retransmits=g.get("total_retrans") if tcp else None,
             rtt_ms=g["rtt_us"] / 1e3 if tcp and "rtt_us" in g else None,
-            errors=g.get("errors") or {}))
+            errors=g.get("errors") or {},
+            late_mean_s=None if tcp else g.get("late_mean_s"),
+            late_max_s=None if tcp else g.get("late_max_s"),
+            sink_drops=int(s.get("drops", 0))))
     return TrafficReport(generators=tuple(out), stopped=stopped, leftover_pids=tuple(leftovers))
 
 

@@ -41,6 +41,7 @@ KINDS = ("udp-cbr", "udp-poisson", "udp-onoff", "tcp-bulk")
 TCP_CHUNK_BYTES = 64 * 1024
 BATCH_ABOVE_PPS = 5_000.0
 BATCH_QUANTUM_S = 0.0005
+BURST_MAX = 256
 STATS_EVERY_S = 0.5
 
 # Payload header of a UDP generator's datagram: magic, seq, send time (CLOCK_REALTIME ns).
@@ -49,6 +50,7 @@ TRAFFIC_MAGIC = b"NTTR"
 _SO_RCVBUFFORCE = 33
 _SO_SNDBUFFORCE = 32
 _IP_RECVTOS = 13
+_SO_RXQ_OVFL = 40
 _PR_SET_TIMERSLACK = 29
 _TCP_INFO = 11
 
@@ -169,7 +171,8 @@ def run_udp_generator(kind: str, dst: str, port: int, size: int, rate_pps: float
     sock.connect((dst, port))
     t0_ns = _await_start(start_s)
     stats = _Stats(stats_path, role="generator", kind=kind, sent=0, bytes=0,
-                   started_wall_ns=t0_ns, elapsed_s=0.0, errors={}, late_mean_s=0.0)
+                   started_wall_ns=t0_ns, elapsed_s=0.0, errors={}, late_mean_s=0.0,
+                   late_max_s=0.0)
     stats.maybe_write(time.monotonic())
     buf = bytearray(size)
     header = TRAFFIC_HEADER.size <= size
@@ -177,22 +180,30 @@ def run_udp_generator(kind: str, dst: str, port: int, size: int, rate_pps: float
     quantum_ns = int(BATCH_QUANTUM_S * 1e9) if rate_pps > BATCH_ABOVE_PPS else 0
     _sleep_until_wall(t0_ns, stop)
     sent = 0
-    late_sum = 0
+    late_sum = late_max = 0
     errors = stats.data["errors"]
     send = sock.send
     clock = time.time_ns
+
+    def update(now: int) -> None:
+        stats.data.update(sent=sent, bytes=sent * size, elapsed_s=max(0.0, (now - t0_ns) / 1e9),
+                          late_mean_s=late_sum / sent / 1e9 if sent else 0.0,
+                          late_max_s=late_max / 1e9)
+
     next_ns = t0_ns + int(next(offsets) * 1e9)
     while not stop.requested:
         now = clock()
         if next_ns > now:
-            stats.data.update(sent=sent, bytes=sent * size, elapsed_s=(now - t0_ns) / 1e9,
-                              late_mean_s=late_sum / sent / 1e9 if sent else 0.0)
+            update(now)
             stats.maybe_write(time.monotonic())
             wait = max(next_ns - now, quantum_ns)
             time.sleep(min(wait, 100_000_000) / 1e9)
             continue
-        # Everything due by now, at once: absolute deadlines, no drift.
-        while next_ns <= now:
+        # What is due by now goes at once (absolute deadlines: no drift), at most
+        # BURST_MAX at a time, so a sender that cannot keep up still sees a stop request
+        # and keeps its counters current (late_max_s then shows how far behind it is).
+        n = 0
+        while next_ns <= now and n < BURST_MAX:
             if header:
                 TRAFFIC_HEADER.pack_into(buf, 0, TRAFFIC_MAGIC, sent, now)
             try:
@@ -202,11 +213,16 @@ def run_udp_generator(kind: str, dst: str, port: int, size: int, rate_pps: float
                 errors[key] = errors.get(key, 0) + 1
             else:
                 sent += 1
-                late_sum += now - next_ns
+                late = now - next_ns
+                late_sum += late
+                if late > late_max:
+                    late_max = late
             next_ns = t0_ns + int(next(offsets) * 1e9)
-    now = clock()
-    stats.data.update(sent=sent, bytes=sent * size, elapsed_s=max(0.0, (now - t0_ns) / 1e9),
-                      late_mean_s=late_sum / sent / 1e9 if sent else 0.0)
+            n += 1
+        if n == BURST_MAX:
+            update(now)
+            stats.maybe_write(time.monotonic())
+    update(clock())
     stats.final()
     sock.close()
 
@@ -285,31 +301,47 @@ def run_tcp_generator(dst: str, port: int, rate_bit_s: float | None, dscp: int,
 
 
 def run_udp_sink(bind: str, port: int, stats_path: Path) -> None:
-    """Count datagrams, bytes and arrival TOS on ``bind:port`` until SIGTERM."""
+    """Count datagrams, bytes and arrival TOS on ``bind:port`` until SIGTERM.
+
+    On SIGTERM it first reads what is still queued in its socket, so a sink that fell
+    behind does not count its own backlog as lost. ``drops``: datagrams its socket
+    buffer had no room for (SO_RXQ_OVFL), the sink's own loss, not the network's.
+    """
     stop = _Stop()
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     _big_buffer(sock, _SO_RCVBUFFORCE, socket.SO_RCVBUF)
     sock.setsockopt(socket.IPPROTO_IP, _IP_RECVTOS, 1)
+    sock.setsockopt(socket.SOL_SOCKET, _SO_RXQ_OVFL, 1)
     sock.bind((bind, port))
     sock.settimeout(0.1)
     stats = _Stats(stats_path, role="sink", protocol="udp", received=0, bytes=0,
-                   first_wall_ns=0, last_wall_ns=0, tos={}, reordered=0)
+                   first_wall_ns=0, last_wall_ns=0, tos={}, reordered=0, drops=0)
     stats.maybe_write(time.monotonic())
     sys.stdout.write("ready\n")
     sys.stdout.flush()
-    received = nbytes = reordered = 0
+    received = nbytes = reordered = drops = 0
     max_seq = -1
     tos_counts: dict[int, int] = {}
-    anc = socket.CMSG_SPACE(4)
-    ipp = socket.IPPROTO_IP
+    anc = socket.CMSG_SPACE(4) + socket.CMSG_SPACE(4)
+    ipp, sol = socket.IPPROTO_IP, socket.SOL_SOCKET
     first = last = 0
-    while not stop.requested:
+    draining = False
+
+    def update() -> None:
+        stats.data.update(received=received, bytes=nbytes, reordered=reordered, drops=drops,
+                          first_wall_ns=first, last_wall_ns=last,
+                          tos={str(k): v for k, v in tos_counts.items()})
+
+    while True:
+        if stop.requested and not draining:
+            draining = True
+            sock.setblocking(False)
         try:
             data, ancdata, _flags, _addr = sock.recvmsg(65536, anc)
-        except (TimeoutError, InterruptedError):
-            stats.data.update(received=received, bytes=nbytes, reordered=reordered,
-                              first_wall_ns=first, last_wall_ns=last,
-                              tos={str(k): v for k, v in tos_counts.items()})
+        except (TimeoutError, BlockingIOError, InterruptedError):
+            if draining:
+                break
+            update()
             stats.maybe_write(time.monotonic())
             continue
         now = time.time_ns()
@@ -321,6 +353,8 @@ def run_udp_sink(bind: str, port: int, stats_path: Path) -> None:
         for level, kind, cdata in ancdata:
             if level == ipp and kind == socket.IP_TOS:
                 tos_counts[cdata[0]] = tos_counts.get(cdata[0], 0) + 1
+            elif level == sol and kind == _SO_RXQ_OVFL:
+                drops = struct.unpack("I", cdata[:4])[0]
         if len(data) >= TRAFFIC_HEADER.size:
             magic, seq, _t = TRAFFIC_HEADER.unpack_from(data)
             if magic == TRAFFIC_MAGIC:
@@ -329,18 +363,18 @@ def run_udp_sink(bind: str, port: int, stats_path: Path) -> None:
                 else:
                     max_seq = seq
         if received % 256 == 0:
-            stats.data.update(received=received, bytes=nbytes, reordered=reordered,
-                              first_wall_ns=first, last_wall_ns=last,
-                              tos={str(k): v for k, v in tos_counts.items()})
+            update()
             stats.maybe_write(time.monotonic())
-    stats.data.update(received=received, bytes=nbytes, reordered=reordered, first_wall_ns=first,
-                      last_wall_ns=last, tos={str(k): v for k, v in tos_counts.items()})
+    update()
     stats.final()
     sock.close()
 
 
 def run_tcp_sink(bind: str, port: int, stats_path: Path) -> None:
-    """Accept connections on ``bind:port`` and count payload bytes until SIGTERM."""
+    """Accept connections on ``bind:port`` and count payload bytes until SIGTERM.
+
+    On SIGTERM it first reads what its connections still hold, until they are empty.
+    """
     stop = _Stop()
     listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -355,11 +389,15 @@ def run_tcp_sink(bind: str, port: int, stats_path: Path) -> None:
     buf = bytearray(1 << 18)
     nbytes = 0
     first = last = 0
-    while not stop.requested:
+    while True:
+        draining = stop.requested
         try:
-            ready, _, _ = select.select([listener.fileno(), *conns], [], [], 0.1)
+            ready, _, _ = select.select([listener.fileno(), *conns], [], [],
+                                        0.0 if draining else 0.1)
         except InterruptedError:
             continue
+        if draining and not ready:
+            break
         for fd in ready:
             if fd == listener.fileno():
                 c, _ = listener.accept()
