@@ -284,7 +284,11 @@ class RtdeRobot:
             raise ValueError(f"accel_rad_s2 and dt_s must be >= 0, got {accel_rad_s2}, {dt_s}")
         self._ensure()
         self._last_write_s = time.monotonic()
-        if not self._control.speedJ(qd.tolist(), float(accel_rad_s2), float(dt_s)):
+        try:
+            accepted = self._control.speedJ(qd.tolist(), float(accel_rad_s2), float(dt_s))
+        except RuntimeError as e:
+            raise self._lose(f"speedJ failed: {e}") from e
+        if not accepted:
             raise self._lose("speedJ refused (connection or control script lost)")
 
     def _speed_stop(self) -> None:
@@ -292,7 +296,8 @@ class RtdeRobot:
         self._last_write_s = time.monotonic()
 
     def stop(self) -> None:
-        """speedStop if connected; never raises (a lost robot stops on its watchdog)."""
+        """speedStop if connected; never raises (a lost robot stops on its watchdog).
+        Like the UR command, it returns once the joints stand still."""
         if self._control is None or self._closed:
             return
         try:
