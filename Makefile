@@ -17,6 +17,17 @@ demo: setup
 
 test: setup lint
 	$(PY) -m pytest -q tests
+	$(MAKE) test-uml
+
+# The lab tests again inside a User-Mode Linux guest, whose kernel has sch_netem (this
+# host's has none): the netem engine only (the userspace engine ran on the host above).
+# One slow CPU there: list the test files that need real netem (add yours).
+UML_TESTS ?= tests/lab/test_lifecycle.py tests/lab/test_impairment.py \
+  tests/lab/test_bad_input.py tests/lab/test_physical.py tests/lab/test_cli_lab.py \
+  tests/unit/test_lab_netem.py
+test-uml: setup
+	scripts/uml/run.sh -- env NMPC_TESTBED_ENGINE=netem $(PY) -m pytest -q -p no:cacheprovider \
+	  $(UML_TESTS)
 
 lint: setup
 	$(VENV)/bin/ruff check nmpc_testbed tests benchmarks

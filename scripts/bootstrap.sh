@@ -6,7 +6,8 @@ set -euo pipefail
 here=$(cd "$(dirname "$0")/.." && pwd)
 cd "$here"
 
-APT_PACKAGES=(iproute2 iptables nftables user-mode-linux busybox-static)
+# gcc + libc6-dev: scripts/uml builds a small LD_PRELOAD shim UML 6.1 needs on AMX hosts.
+APT_PACKAGES=(iproute2 iptables nftables user-mode-linux busybox-static gcc libc6-dev)
 PY=${PYTHON:-python3}
 
 stamp=.venv/.bootstrap-stamp

@@ -27,7 +27,13 @@ print("ready", flush=True)
 got, copies, order = {}, 0, []
 deadline = None
 while True:
-    s.settimeout(wait_s if deadline is None else max(0.001, deadline - time.monotonic()))
+    # The sender may take long to start (a loaded machine, the UML guest): wait for the
+    # first datagram; after that, wait_s of silence (or wait_s after the last one) ends it.
+    if deadline is not None:
+        timeout = max(0.001, deadline - time.monotonic())
+    else:
+        timeout = wait_s if got else 60.0
+    s.settimeout(timeout)
     try:
         data, anc, _, _ = s.recvmsg(2048, 64)
     except socket.timeout:
