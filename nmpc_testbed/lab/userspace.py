@@ -488,8 +488,9 @@ class UserspaceEngine:
         return {d: impairment_from_json(reply["directions"][d]["impairment"]) for d in DIRECTIONS}
 
     def counters(self, ports: Ports) -> dict[str, dict[str, int]]:
-        """Per direction: offered, sent, dropped_loss, dropped_limit, duplicated,
-        corrupted, reordered, overruns, held. From the consumer, or its last snapshot."""
+        """Per direction: offered, sent, dropped (= dropped_loss + dropped_limit +
+        overruns), duplicated, corrupted, reordered, held, duplicates_unsent. From the
+        consumer, or its last snapshot when it no longer answers."""
         state_dir = Path(ports.state_dir)
         try:
             reply = _control(state_dir, {"op": "status"}, timeout_s=1.0)
@@ -702,10 +703,7 @@ class Consumer:
         gc.disable()
         nl_fd = self.nl.fileno()
         listen_fd = self.listener.fileno()
-        for data in self.nl.early:
-            self._handle(data, len(data), time.monotonic_ns())
-        self.nl.early.clear()
-        self._flush()
+        self._handle_early()
         self._update_rlists()
         heap = self.heap
         mono = time.monotonic_ns
@@ -980,9 +978,11 @@ class Consumer:
         for d in self.directions.values():
             k = kernel.get(d.queue, {"bound": False, "total": 0, "queue_dropped": 0,
                                      "user_dropped": 0})
-            counters = {**d.channel.counters(), "sent": d.sent, "held": d.held,
-                        "duplicates_unsent": d.duplicates_unsent,
-                        "overruns": int(k["queue_dropped"]) + int(k["user_dropped"])}
+            overruns = int(k["queue_dropped"]) + int(k["user_dropped"])
+            ch = d.channel.counters()
+            counters = {**ch, "sent": d.sent, "held": d.held,
+                        "dropped": ch["dropped_loss"] + ch["dropped_limit"] + overruns,
+                        "duplicates_unsent": d.duplicates_unsent, "overruns": overruns}
             directions[d.name] = {"queue": d.queue, "counters": counters, "kernel": k,
                                   "impairment": impairment_to_json(d.channel.impairment),
                                   "limit_packets": d.channel.limit}
@@ -1001,17 +1001,28 @@ class Consumer:
                 "max_late_ms": round((self.max_late_ns + LATE_NS) / 1e6, 3)
                 if self.late_releases else 0.0}
 
+    def _handle_early(self) -> None:
+        """Packets that came while a config request waited for its ACK: theirs now."""
+        early, self.nl.early = self.nl.early, []
+        for data in early:
+            self._handle(bytearray(data), len(data), time.monotonic_ns())
+        self._flush()
+
     def reconfigure(self, directions: Mapping[str, Any]) -> None:
         new = {name: impairment_from_json(directions[name]["impairment"]) for name in DIRECTIONS}
+        limits = {d.queue: int(directions[d.name]["limit_packets"])
+                  for d in self.directions.values()}
+        for queue, limit in limits.items():
+            if limit != self.limits[queue]:
+                self.nl.set_maxlen(queue, kernel_queue_maxlen(limit))
+                self.limits[queue] = limit
+        # set_maxlen waited for the kernel's ACK; packets read meanwhile were stashed.
+        # They came before the change, so they get the settings they came under.
+        self._handle_early()
         for d in self.directions.values():
-            limit = int(directions[d.name]["limit_packets"])
-            if limit != self.limits[d.queue]:
-                self.nl.set_maxlen(d.queue, kernel_queue_maxlen(limit))
-                self.limits[d.queue] = limit
-            d.channel.limit = limit
+            d.channel.limit = limits[d.queue]
             d.channel.reconfigure(new[d.name])
         self._update_lazy()
-        self._flush()
 
     def _accept(self) -> None:
         try:

@@ -103,22 +103,79 @@ def _assert_loss(r, prob: float, profile: str) -> None:
         f"{r.direction} loss {r.loss:.4f}, asked {prob} +- 3 sigma ({3 * sigma:.4f}); {profile}")
 
 
+MACHINE_PROBE = """
+import ctypes, os, select, time
+ctypes.CDLL(None).prctl(29, 1, 0, 0, 0)
+os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+late = n = 0
+end = time.monotonic() + 1.0
+while time.monotonic() < end:
+    due = time.monotonic_ns() + 500_000
+    select.select([], [], [], 0.0005)
+    late += time.monotonic_ns() - due > 500_000
+    n += 1
+print(late / n)
+"""
+
+
+def machine_late_fraction() -> float:
+    """How often a bare SCHED_FIFO sleeper wakes over 0.5 ms late here, right now."""
+    done = subprocess.run([sys.executable, "-c", MACHINE_PROBE], capture_output=True,
+                          text=True, check=True)
+    return float(done.stdout)
+
+
+def on_time(make_testbed, table: dict, measure, attempts: int = 3):
+    """Build a testbed and measure on it; on a fresh one again while the consumer says it
+    was not scheduled on time (more than 1 % of its releases over 0.5 ms late).
+
+    Returns the testbed, the measurement and a note for assertion messages. The note
+    says ``overloaded`` when, after the last attempt, a bare SCHED_FIFO sleeper is late
+    as often: then this machine cannot schedule anything on time, and ``judge_timing``
+    skips the timing assertions (the others still run). A consumer late on a machine
+    that is not is asserted on, and fails.
+    """
+    engine = engine_by_name("userspace")
+    for attempt in range(attempts):
+        tb = make_testbed(table)
+        result = measure(tb)
+        health = engine.health(tb.ports)
+        released = sum(c["sent"] for c in engine.counters(tb.ports).values())
+        late = health["late_releases"] / max(released, 1)
+        note = (f"attempt {attempt + 1}: consumer late (>0.5 ms) for {100 * late:.1f} % of "
+                f"{released} releases, worst {health['max_late_ms']} ms")
+        if late <= 0.01:
+            return tb, result, note
+        if attempt == attempts - 1:
+            machine = machine_late_fraction()
+            if machine > 0.01:
+                note += (f"; overloaded: a bare SCHED_FIFO sleeper wakes late "
+                         f"{100 * machine:.1f} % of the time here now")
+            return tb, result, note
+        topo.teardown(tb.name)
+    raise AssertionError("unreachable")
+
+
+def judge_timing(note: str) -> None:
+    if "overloaded" in note:
+        pytest.skip(f"timing not judged: this machine cannot schedule on time now ({note})")
+
+
 # --------------------------------------------------------------------------- impairment
 
 
 def test_each_direction_gets_its_own_delay_and_loss(make_testbed, bench):
     table = {"forward": {"delay_ms": 30, "loss_pct": 10}, "backward": {"delay_ms": 80}}
-    tb = make_testbed(table)
     engine = engine_by_name("userspace")
-    run = bench.probe(tb, 1000, 4000, {"forward": 0.030, "backward": 0.080})
+    tb, run, note = on_time(make_testbed, table, lambda tb: bench.probe(
+        tb, 1000, 4000, {"forward": 0.030, "backward": 0.080}))
     fwd, bwd = run.results["forward"], run.results["backward"]
-    _assert_delayed(fwd, 30, str(table))
-    _assert_delayed(bwd, 80, str(table))
     _assert_loss(fwd, 0.10, str(table))
     assert bwd.received == bwd.sent, f"backward has no loss set: {bwd.summary()}"
     counters = engine.counters(tb.ports)
     assert counters["forward"]["offered"] == fwd.sent, counters
     assert counters["forward"]["dropped_loss"] == fwd.sent - fwd.received, counters
+    assert counters["forward"]["dropped"] == counters["forward"]["dropped_loss"], counters
     assert counters["forward"]["sent"] == fwd.received, counters
     assert counters["backward"]["dropped_loss"] == 0, counters
     assert counters["backward"]["sent"] == bwd.received, counters
@@ -127,17 +184,21 @@ def test_each_direction_gets_its_own_delay_and_loss(make_testbed, bench):
     assert status["health"]["ok"], status["health"]
     assert isinstance(status["health"]["seed"], int)
     assert status["matches_request"], status.get("differences")
+    judge_timing(note)
+    _assert_delayed(fwd, 30, f"{table}; {note}")
+    _assert_delayed(bwd, 80, f"{table}; {note}")
 
 
 def test_ingress_path_queues_by_the_port_packets_enter_by(make_testbed, bench):
     table = {"forward": {"delay_ms": 30, "path": "ingress"}, "backward": {"delay_ms": 10}}
-    tb = make_testbed(table)
+    tb, run, note = on_time(make_testbed, table, lambda tb: bench.probe(
+        tb, 500, 1000, {"forward": 0.030, "backward": 0.010}))
     rules = _ruleset(tb.switch_netns)
     assert f"--physdev-in {tb.controller.port} " in rules, rules
     assert f"--physdev-out {tb.controller.port} " in rules, rules
-    run = bench.probe(tb, 500, 1000, {"forward": 0.030, "backward": 0.010})
-    _assert_delayed(run.results["forward"], 30, str(table))
-    _assert_delayed(run.results["backward"], 10, str(table))
+    judge_timing(note)
+    _assert_delayed(run.results["forward"], 30, f"{table}; {note}")
+    _assert_delayed(run.results["backward"], 10, f"{table}; {note}")
     assert engine_by_name("userspace").health(tb.ports)["rules"]
 
 
@@ -155,33 +216,40 @@ def test_a_seed_repeats_the_loss_pattern(make_testbed, bench):
 def test_rate_serialises_by_frame_size(make_testbed, bench):
     # 1000-byte payloads are 1042-byte frames (UDP 8 + IP 20 + Ethernet 14): 8.336 ms
     # each at 1 Mbit/s, so a fast burst comes out spaced by that.
-    tb = make_testbed({"forward": {"rate_mbit": 1, "limit_packets": 100}})
-    r = bench.probe(tb, 2000, 40, {"forward": 0.0}, size=1000, directions=("forward",)).results
-    fwd = r["forward"]
+    _, run, note = on_time(make_testbed, {"forward": {"rate_mbit": 1, "limit_packets": 100}},
+                           lambda tb: bench.probe(tb, 2000, 40, {"forward": 0.0}, size=1000,
+                                                  directions=("forward",)))
+    fwd = run.results["forward"]
     assert fwd.received == 40, fwd.summary()
+    judge_timing(note)
     gaps_ms = sorted((b - a) / 1e6 for a, b in zip(fwd.recv_ns, fwd.recv_ns[1:], strict=False))
     median = gaps_ms[len(gaps_ms) // 2]
-    assert abs(median - 8.336) <= 0.3, f"median gap {median:.3f} ms, want 8.336: {gaps_ms}"
+    assert abs(median - 8.336) <= 0.3, f"median gap {median:.3f} ms, want 8.336 ({note}): {gaps_ms}"
 
 
 def test_a_full_queue_drops_what_exceeds_the_limit(make_testbed, bench):
     # 100 packets in 50 ms into a 100 ms delay: nothing leaves before the burst ends, so
     # the 10-packet queue takes the first 10 and drops the other 90.
-    tb = make_testbed({"forward": {"delay_ms": 100, "limit_packets": 10}})
-    r = bench.probe(tb, 2000, 100, {"forward": 0.100}, directions=("forward",)).results
+    tb, run, note = on_time(make_testbed, {"forward": {"delay_ms": 100, "limit_packets": 10}},
+                            lambda tb: bench.probe(tb, 2000, 100, {"forward": 0.100},
+                                                   directions=("forward",)))
+    fwd = run.results["forward"]
     counters = engine_by_name("userspace").counters(tb.ports)["forward"]
-    assert r["forward"].received == 10 and sorted(r["forward"].seq) == list(range(10)), \
-        r["forward"].summary()
+    judge_timing(note)  # a sender stalled past the delay lets the queue drain early
+    assert fwd.received == 10 and sorted(fwd.seq) == list(range(10)), (fwd.summary(), note)
     assert counters["dropped_limit"] == 90 and counters["sent"] == 10, counters
 
 
 def test_reordered_packets_go_at_once_and_overtake(make_testbed, bench):
-    tb = make_testbed({"forward": {"delay_ms": 50, "reorder_pct": 25}})
-    r = bench.probe(tb, 500, 1000, {"forward": 0.050}, directions=("forward",)).results
-    fwd = r["forward"]
+    tb, run, note = on_time(make_testbed, {"forward": {"delay_ms": 50, "reorder_pct": 25}},
+                            lambda tb: bench.probe(tb, 500, 1000, {"forward": 0.050},
+                                                   directions=("forward",)))
+    fwd = run.results["forward"]
     counters = engine_by_name("userspace").counters(tb.ports)["forward"]
+    judge_timing(note)
     at_once = sum(e < -40 for e in fwd.error_ms)  # about 50 ms early = not delayed
-    assert fwd.received == 1000 and at_once == counters["reordered"], (fwd.summary(), counters)
+    assert fwd.received == 1000 and at_once == counters["reordered"], (fwd.summary(), counters,
+                                                                       note)
     assert abs(at_once / 1000 - 0.25) <= 3 * math.sqrt(0.25 * 0.75 / 1000), fwd.summary()
     assert fwd.reordered > 0, fwd.summary()
 
@@ -208,51 +276,65 @@ def test_corrupted_packets_fail_their_checksum_at_the_receiver(make_testbed, ben
 
 def test_duplicates_arrive_twice_each_with_its_own_delay(make_testbed, bench):
     table = {"forward": {"delay_ms": 20, "duplicate_pct": 50}, "backward": {"delay_ms": 20}}
-    tb = make_testbed(table)
-    # One packet the other way first, so the bridge has learned the plant's MAC (as any
-    # real exchange does: ARP alone teaches it).
-    bench.probe(tb, 100, 5, {"backward": 0.02}, directions=("backward",))
-    r = bench.probe(tb, 500, 2000, {"forward": 0.020}, directions=("forward",)).results
-    fwd = r["forward"]
+
+    def measure(tb):
+        # A few packets the other way first, so the bridge has learned the plant's MAC
+        # (as any real exchange does: ARP alone teaches it).
+        bench.probe(tb, 100, 5, {"backward": 0.02}, directions=("backward",))
+        return bench.probe(tb, 500, 2000, {"forward": 0.020}, directions=("forward",))
+
+    tb, run, note = on_time(make_testbed, table, measure)
+    fwd = run.results["forward"]
     counters = engine_by_name("userspace").counters(tb.ports)["forward"]
     assert fwd.received == fwd.sent, f"a duplicated channel without loss lost packets: {fwd.summary()}"
     assert counters["duplicates_unsent"] == 0, counters
     assert fwd.duplicates == counters["duplicated"], (fwd.summary(), counters)
     _assert_loss_like = abs(fwd.duplicates / fwd.sent - 0.5) <= 3 * math.sqrt(0.25 / fwd.sent)
     assert _assert_loss_like, f"duplicate rate {fwd.duplicates / fwd.sent:.3f}, asked 0.5"
-    _assert_delayed(fwd, 20, str(table))
+    judge_timing(note)
+    _assert_delayed(fwd, 20, f"{table}; {note}")
 
 
 # --------------------------------------------------------------------------- live change
 
 
 def test_live_change_keeps_queued_packets_and_the_consumer(make_testbed, bench):
-    tb = make_testbed({"forward": {"delay_ms": 200}, "backward": {"delay_ms": 10}})
-    pid = bench.consumer_pid(tb)
-    result = {}
-    thread = threading.Thread(target=lambda: result.update(run=bench.probe(
-        tb, 500, 1500, {"forward": 0.0}, directions=("forward",))))
-    thread.start()
     engine = engine_by_name("userspace")
-    deadline = time.monotonic() + 30
-    while engine.counters(tb.ports)["forward"]["offered"] < 400:  # 0.8 s of probes
-        assert time.monotonic() < deadline and thread.is_alive(), "probes did not start"
-        time.sleep(0.01)
-    got = topo.apply_impairments(tb.name, Impairment(delay_s=0.020), Impairment(delay_s=0.010))
-    changed_ns = time.time_ns()
-    thread.join()
+
+    def measure(tb):
+        pid = bench.consumer_pid(tb)
+        result = {}
+        thread = threading.Thread(target=lambda: result.update(run=bench.probe(
+            tb, 500, 1500, {"forward": 0.0}, directions=("forward",))))
+        thread.start()
+        deadline = time.monotonic() + 30
+        while engine.counters(tb.ports)["forward"]["offered"] < 400:  # 0.8 s of probes
+            assert time.monotonic() < deadline and thread.is_alive(), "probes did not start"
+            time.sleep(0.01)
+        got = topo.apply_impairments(tb.name, Impairment(delay_s=0.020),
+                                     Impairment(delay_s=0.010))
+        changed_ns = time.time_ns()
+        thread.join()
+        return pid, got, changed_ns, result["run"]
+
+    tb, (pid, got, changed_ns, run), note = on_time(
+        make_testbed, {"forward": {"delay_ms": 200}, "backward": {"delay_ms": 10}}, measure)
     assert got["forward"].delay_s == 0.020
     assert bench.consumer_pid(tb) == pid and _alive(pid), "the consumer was restarted"
-    fwd = result["run"].results["forward"]
-    assert fwd.received == fwd.sent == 1500, f"queued packets were dropped: {fwd.summary()}"
+    fwd = run.results["forward"]
+    counters = engine.counters(tb.ports)["forward"]
+    missing = sorted(set(range(1500)) - set(fwd.seq))
+    assert fwd.received == fwd.sent == 1500, (f"queued packets were dropped: {fwd.summary()}; "
+                                              f"missing {missing[:10]}; {counters}")
     before = [(r - s) / 1e6 for s, r in zip(fwd.send_ns, fwd.recv_ns, strict=True)
               if s < changed_ns - 250_000_000]
     after = [(r - s) / 1e6 for s, r in zip(fwd.send_ns, fwd.recv_ns, strict=True)
              if s > changed_ns + 50_000_000]
+    judge_timing(note)
     assert len(before) > 100 and len(after) > 500, (len(before), len(after))
-    assert all(abs(d - 200) <= P90_TOL_MS for d in sorted(before)[: int(0.9 * len(before))])
-    assert abs(sorted(before)[len(before) // 2] - 200) <= MEDIAN_TOL_MS, before[:20]
-    assert abs(sorted(after)[len(after) // 2] - 20) <= MEDIAN_TOL_MS, after[:20]
+    assert all(abs(d - 200) <= P90_TOL_MS for d in sorted(before)[: int(0.9 * len(before))]), note
+    assert abs(sorted(before)[len(before) // 2] - 200) <= MEDIAN_TOL_MS, (before[:20], note)
+    assert abs(sorted(after)[len(after) // 2] - 20) <= MEDIAN_TOL_MS, (after[:20], note)
 
 
 # --------------------------------------------------------------------------- failure, removal
