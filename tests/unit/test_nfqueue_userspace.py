@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import struct
 from pathlib import Path
 
 import pytest
@@ -9,6 +10,7 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from nmpc_testbed.errors import ProfileError
+from nmpc_testbed.lab import nfqueue as nq
 from nmpc_testbed.lab import userspace as us
 from nmpc_testbed.lab.shaping import Ports, ShapingEngine, auto_limit_packets
 from nmpc_testbed.profiles import (
@@ -132,3 +134,88 @@ def test_impairment_json_names_bad_keys():
         us.impairment_from_json({"delay": 1})
     with pytest.raises(ValueError, match="loss.model"):
         us.impairment_from_json({"loss": {"model": "burst"}})
+
+
+class _FakeNl:
+    """Stands in for the kernel side of NfqueueSocket: records what the consumer sends."""
+
+    def __init__(self, early: list[bytes]) -> None:
+        self.early: list[bytes] = []
+        self._pending = early
+        self.sent: list[bytes] = []
+        self.maxlen: dict[int, int] = {}
+        self.sock = self
+
+    def send(self, data) -> None:
+        self.sent.append(bytes(data))
+
+    def set_maxlen(self, queue: int, maxlen: int) -> None:
+        # The kernel hands packets over while we wait for its ACK.
+        self.maxlen[queue] = maxlen
+        self.early.extend(self._pending)
+        self._pending = []
+
+
+def _consumer(tmp_path, forward: Impairment, backward: Impairment) -> us.Consumer:
+    import json
+
+    config = us.UserspaceEngine()._config(PORTS, forward, backward, seed=3)
+    (tmp_path / us.CONFIG_FILE).write_text(json.dumps(config))
+    return us.Consumer("nt-sw", tmp_path)
+
+
+def test_a_packet_read_during_a_live_change_gets_its_fate_under_the_old_settings(tmp_path):
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_nfqueue import kernel_packet
+
+    c = _consumer(tmp_path, Impairment(delay_s=0.2), Impairment(delay_s=0.2))
+    c.nl = _FakeNl([kernel_packet(1, 42, b"\x45" + b"\0" * 27, ts=None)])
+    new = us.UserspaceEngine()._config(PORTS, Impairment(delay_s=0.02, limit_packets=50),
+                                       Impairment(delay_s=0.2), seed=3)
+    c.reconfigure(new["directions"])
+    assert c.nl.maxlen == {1: us.kernel_queue_maxlen(50)}
+    forward = c.directions[1]
+    assert forward.channel.counters()["offered"] == 1 and forward.held == 1
+    (release_ns, _, queue, packet_id, _) = c.heap[0]
+    assert (queue, packet_id) == (1, 42)
+    assert forward.channel.impairment.delay_s == 0.02 and forward.channel.limit == 50
+    # Held for the 200 ms it came under, not the 20 ms that followed.
+    assert release_ns - forward.last_arrival_ns == pytest.approx(0.2e9, abs=1e3)
+
+
+def test_loss_and_release_order_follow_the_channel(tmp_path):
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_nfqueue import kernel_packet
+
+    from nmpc_testbed.channel import Channel
+
+    forward = Impairment(delay_s=0.01, loss=RandomLoss(0.3), jitter_s=0.005)
+    c = _consumer(tmp_path, forward, Impairment())
+    c.nl = _FakeNl([])
+    c.real_minus_mono_ns = 0
+    twin = Channel(forward, seed=us.direction_seed(3, "forward"),
+                   default_limit=us.limit_packets(forward))
+    expected = {}
+    for i in range(200):
+        t_ns = 1_000_000_000 + i * 1_000_000
+        data = bytearray(kernel_packet(1, i, b"\x45" + b"\0" * 27,
+                                       ts=(t_ns // 10**9, t_ns % 10**9 // 1000)))
+        c._handle(data, len(data), t_ns + 1)
+        got = twin.offer(t_ns / 1e9, 28 + us.ETH_HLEN)
+        if got:
+            expected[i] = int(got[0].release_s * 1e9)
+    c._flush()
+    held = {packet_id: release for release, _, _, packet_id, _ in c.heap}
+    assert held == expected  # the same fates and release times as a sim Channel
+    drops = [m for data in c.nl.sent for m in nq.split_messages(data)]
+    assert len(drops) == 200 - len(expected)
+    c._release(10**12)
+    c._flush()
+    accepts = c.nl.sent[-1]
+    ids = [struct.unpack_from(">II", accepts, m.offset + 24) for m in nq.split_messages(accepts)]
+    assert [pid for _, pid in ids] == sorted(expected, key=lambda i: (expected[i], i))
+    assert all(code == nq.NF_ACCEPT for code, _ in ids)
