@@ -64,6 +64,7 @@ class PlantLog:
 TICK_COLUMNS = ("t_ns", "mono_ns", "robot_time_s", "q_rad", "qd_rad_s", "u_rad_s2", "stopped",
                 "based_on_ns", "index")
 APPLIED_COLUMNS = ("t_ns", "based_on_ns", "send_time_ns")
+_REST = np.zeros(6)
 
 
 def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[str, int], *,
@@ -75,26 +76,25 @@ def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[
     s = core.settings
     period_ns = round(s.robot_period_s * 1e9)
     every = s.ticks_per_state
+    stop_accel = s.stop_accel_rad_s2
     state: JointState | None = None
-    was_stopped = None
     k = 0
     late_ticks = 0
     sent = send_errors = 0
     next_tick = time.monotonic_ns()
 
     def apply(cmd: Command, now_ns: int) -> None:
-        nonlocal was_stopped
         if state is None or core.fault:
             return
         try:
             if cmd.stop:
-                # Only on the transition: a stop is a motion command of its own.
-                if was_stopped is not True:
-                    robot.stop()
+                # A speed command to rest, not speedStop: speedStop blocks until the
+                # robot stands still, and the loop must keep listening for a controller
+                # that comes back.
+                robot.command_speed(_REST, stop_accel, s.robot_period_s)
             else:
                 qd_target, a = speed_command_for_acceleration(state.qd_rad_s, cmd.u_rad_s2, s.robot_period_s)
                 robot.command_speed(qd_target, a, s.robot_period_s)
-            was_stopped = cmd.stop
         except RobotError as e:
             core.fault = True
             if log is not None:
@@ -132,9 +132,7 @@ def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[
                 late_ticks += 1
             try:
                 state = robot.read_state()
-                if core.fault:
-                    core.fault = False
-                    was_stopped = None  # the adapter stopped the robot when it came back
+                core.fault = False
             except RobotError as e:
                 core.fault = True
                 if log is not None:
