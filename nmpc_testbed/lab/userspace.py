@@ -698,6 +698,12 @@ class Consumer:
     def run(self) -> None:
         signal.signal(signal.SIGTERM, self._on_signal)
         signal.signal(signal.SIGINT, self._on_signal)
+        # A signal also writes to this pipe, which select() watches: without it select
+        # would resume after the handler and the loop notice only at its next timeout.
+        self.wake_r, wake_w = os.pipe()
+        os.set_blocking(self.wake_r, False)
+        os.set_blocking(wake_w, False)
+        signal.set_wakeup_fd(wake_w)
         gc.collect()
         gc.freeze()
         gc.disable()
@@ -747,12 +753,15 @@ class Consumer:
                     self._drain()
                 elif fd == listen_fd:
                     self._accept()
+                elif fd == self.wake_r:
+                    with contextlib.suppress(BlockingIOError):
+                        os.read(self.wake_r, 512)
                 else:
                     self._client_readable(fd)
         self._shutdown()
 
     def _update_rlists(self) -> None:
-        base = [self.listener.fileno(), *self.clients]
+        base = [self.wake_r, self.listener.fileno(), *self.clients]
         self.rlist = [self.nl.fileno(), *base]
         self.rlist_lazy = base
 
