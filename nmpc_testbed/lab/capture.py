@@ -321,7 +321,7 @@ class MeasureReport:
     backward: DirectionReport
     clock: str = CLOCK_NOTE
     engine_counters: Mapping[str, Mapping[str, int]] | None = None  # over the run, all traffic
-    engine_cpu_pct: float | None = None  # the engine's process, over the run
+    engine_cpu_pct: float | None = None  # the engine's process, while the probes were sent
     capture: Mapping[str, Any] | None = None
     notes: tuple[str, ...] = field(default_factory=tuple)
 
@@ -400,7 +400,7 @@ def format_report(r: MeasureReport) -> str:
                              f"{ms(b.transit_error_p99_s)} ms (transit - asked)")
     if r.engine_cpu_pct is not None:
         lines.append("")
-        lines.append(f"engine process CPU over the run: {r.engine_cpu_pct:.1f} % of one core")
+        lines.append(f"engine process CPU while probing: {r.engine_cpu_pct:.1f} % of one core")
     for note in r.notes:
         lines.append(f"note: {note}")
     return "\n".join(lines)
@@ -527,6 +527,14 @@ def _linger_s(asked: Mapping[str, Impairment] | None) -> float:
     return 0.5 + 1.5 * longest
 
 
+def _warmup_s(asked: Mapping[str, Impairment] | None) -> float:
+    """How long a sender may wait for ARP, which crosses both impaired directions."""
+    if not asked:
+        return 5.0
+    rtt = sum(imp.delay_s + 4.0 * imp.jitter_s for imp in asked.values())
+    return 3.0 + 5.0 * rtt
+
+
 def _cpu_ticks(pid: int) -> int | None:
     try:
         fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
@@ -609,9 +617,10 @@ def run_probes(setup: MeasureSetup, rate_pps: float = DEFAULT_RATE_PPS,
                                 str(PROBE_PORTS[d]), "--direction", d, "--run-id", str(run_id),
                                 "--rate-pps", repr(float(rate_pps)), "--count", str(count),
                                 "--size", str(size), "--bind", src.address, "--start-ns",
-                                "stdin", "--out", str(out)], out)
+                                "stdin", "--warmup-s", repr(_warmup_s(setup.asked)),
+                                "--out", str(out)], out)
             procs.append(senders[d])
-        deadline = time.monotonic() + _READY_TIMEOUT_S
+        deadline = time.monotonic() + _READY_TIMEOUT_S + _warmup_s(setup.asked)
         for d in DIRECTIONS:
             senders[d].wait_ready(deadline)
         before, engine_pid, ticks0 = _engine_snapshot(setup)
@@ -628,9 +637,11 @@ def run_probes(setup: MeasureSetup, rate_pps: float = DEFAULT_RATE_PPS,
             except subprocess.TimeoutExpired:
                 raise LabError(f"{senders[d].role} did not finish within {duration_s + 30:.0f} s: "
                                f"{senders[d].log_tail()}") from None
-        time.sleep(_linger_s(setup.asked))
-        after, _, ticks1 = _engine_snapshot(setup)
+        # Engine CPU over the sending window (steady state), not the idle tail after it.
+        ticks1 = _cpu_ticks(engine_pid) if engine_pid else None
         elapsed_s = (time.time_ns() - start_ns) / 1e9
+        time.sleep(_linger_s(setup.asked))
+        after, _, _ = _engine_snapshot(setup)
         for p in procs:
             p.stop()
         sent = {d: senders[d].result() for d in DIRECTIONS}
@@ -669,6 +680,9 @@ def run_probes(setup: MeasureSetup, rate_pps: float = DEFAULT_RATE_PPS,
                              "up to that")
             if s["stopped_early"]:
                 notes.append(f"{d}: the sender was stopped early")
+            if not s.get("neighbour_resolved", True):
+                notes.append(f"{d}: {dst.address} was not resolved (ARP) before probing: the "
+                             "first probes waited for it (delay) or were dropped (loss)")
             tos = tuple(sorted({int(t) for t in np.unique(rows[:, 3]) if t >= 0}))
             reports[d] = DirectionReport(
                 direction=d, sender=src.name, receiver=dst.name, stats=stats, pacing=pacing,

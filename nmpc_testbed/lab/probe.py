@@ -6,6 +6,7 @@ A probe is one UDP datagram whose payload starts with a fixed header:
 
 (network byte order, 32 bytes), then zero padding up to the asked size. ``run_id`` is
 random per measurement, so packets of an earlier or concurrent run are not counted.
+``flags`` bit 0 marks a warm-up datagram, which nobody counts (see ``warm_up``).
 ``send_ns`` is CLOCK_REALTIME read just before the send; the receiver stamps arrival
 with the kernel's receive timestamp (SO_TIMESTAMPNS, also CLOCK_REALTIME). All network
 namespaces of one host share that clock, so ``recv_ns - send_ns`` is the one-way delay
@@ -15,7 +16,10 @@ clock and the packet reaching the kernel.
 Three process kinds run this module (``python -m nmpc_testbed.lab.probe KIND ...``),
 each started inside its namespace by ``nmpc_testbed.lab.capture``:
 
-- ``send``: paces probes with absolute deadlines (``start_ns + seq / rate``), so a late
+- ``send``: first makes sure the kernel knows the receiver's link-layer address
+  (``warm_up``: ARP crosses the impaired ports too, and probes queued behind an
+  unresolved neighbour would be delayed by a round trip, or dropped when its queue
+  overflows); then paces probes with absolute deadlines (``start_ns + seq / rate``), so a late
   wake-up sends what is due at once instead of drifting; records how late each send
   was (the sender's own pacing error) and which sends failed;
 - ``recv``: counts every probe of its run with its kernel arrival time, the TOS byte it
@@ -53,6 +57,7 @@ VERSION = 1
 HEADER = struct.Struct("!4sBBHQQq")
 HEADER_BYTES = HEADER.size  # 32
 MAX_PAYLOAD = 1472
+FLAG_WARMUP = 1
 DIRECTION_CODES = {"forward": 0, "backward": 1}
 DIRECTION_NAMES = {v: k for k, v in DIRECTION_CODES.items()}
 
@@ -81,13 +86,59 @@ def encode(direction: str, run_id: int, seq: int, send_ns: int, size: int) -> by
 
 
 def decode(data: bytes | memoryview, run_id: int) -> tuple[int, int, int] | None:
-    """(direction code, seq, send_ns) of a probe of this run; None for anything else."""
+    """(direction code, seq, send_ns) of a probe of this run; None for anything else
+    (including its warm-up datagrams)."""
     if len(data) < HEADER_BYTES:
         return None
-    magic, version, direction, _flags, rid, seq, send_ns = HEADER.unpack_from(data)
-    if magic != MAGIC or version != VERSION or rid != run_id or direction not in DIRECTION_NAMES:
+    magic, version, direction, flags, rid, seq, send_ns = HEADER.unpack_from(data)
+    if (magic != MAGIC or version != VERSION or rid != run_id or flags & FLAG_WARMUP
+            or direction not in DIRECTION_NAMES):
         return None
     return direction, seq, send_ns
+
+
+def neighbour_resolved(ip: str) -> bool:
+    """Does this namespace's ARP table hold a complete entry for ``ip``?"""
+    try:
+        lines = Path("/proc/net/arp").read_text().splitlines()[1:]
+    except OSError:
+        return False
+    for line in lines:
+        f = line.split()
+        if len(f) >= 3 and f[0] == ip and int(f[2], 16) & 0x2:  # ATF_COM
+            return True
+    return False
+
+
+def _is_local(ip: str) -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        try:
+            s.bind((ip, 0))
+        except OSError:
+            return False
+    return True
+
+
+def warm_up(sock: socket.socket, dst: str, payload: bytes, timeout_s: float) -> bool:
+    """Send ``payload`` (a datagram receivers ignore) until ``dst`` is resolved.
+
+    One every 0.2 s, so a lost ARP request or reply is retried; True once the kernel
+    has the neighbour (or ``dst`` is local: no ARP), False if ``timeout_s`` passed.
+    """
+    if _is_local(dst):
+        return True
+    deadline = time.monotonic() + timeout_s
+    next_send = 0.0
+    while not neighbour_resolved(dst):
+        now = time.monotonic()
+        if now >= deadline:
+            return False
+        if now >= next_send:
+            with contextlib.suppress(OSError):
+                sock.send(payload)
+            next_send = now + 0.2
+        time.sleep(0.005)
+    return True
 
 
 def percentiles(values: Sequence[int], qs: Sequence[float]) -> list[int]:
@@ -154,7 +205,7 @@ def _write_records(path: Path, columns: Sequence[array]) -> None:
 
 def run_sender(dst: str, port: int, direction: str, run_id: int, rate_pps: float,
                count: int, size: int, start_ns: int | None, out: Path,
-               bind: str | None = None, dscp: int = 0) -> dict:
+               bind: str | None = None, dscp: int = 0, warmup_s: float = 5.0) -> dict:
     """Send ``count`` probes at ``rate_pps`` from ``start_ns`` (CLOCK_REALTIME) on.
 
     ``start_ns`` None: after ``ready``, wait for a line ``start NS`` on stdin, so the
@@ -169,8 +220,10 @@ def run_sender(dst: str, port: int, direction: str, run_id: int, rate_pps: float
     if bind:
         sock.bind((bind, 0))
     sock.connect((dst, port))
-    buf = bytearray(encode(direction, run_id, 0, 0, size))
     code = DIRECTION_CODES[direction]
+    warm = HEADER.pack(MAGIC, VERSION, code, FLAG_WARMUP, run_id, 0, 0)
+    resolved = warm_up(sock, dst, warm, warmup_s)
+    buf = bytearray(encode(direction, run_id, 0, 0, size))
     pack_into = HEADER.pack_into
     send = sock.send
     clock = time.time_ns
@@ -217,6 +270,7 @@ def run_sender(dst: str, port: int, direction: str, run_id: int, rate_pps: float
                         "mean": int(sum(lateness) / len(lateness)) if lateness else 0},
         # A stepped wall clock would bias every delay; the caller reports it.
         "clock_step_ns": offset_end - offset_start,
+        "neighbour_resolved": resolved,
     }
     _write_json(out, result)
     sock.close()
@@ -239,6 +293,7 @@ def run_receiver(bind: str, port: int, run_id: int, out: Path) -> dict:
     sock.settimeout(0.1)
     seqs, sends, recvs, toss = array("q"), array("q"), array("q"), array("q")
     foreign = 0
+    warmups = 0
     overflow = 0
     no_stamp = 0
     anc = socket.CMSG_SPACE(16) + socket.CMSG_SPACE(4) + socket.CMSG_SPACE(4)
@@ -271,9 +326,12 @@ def run_receiver(bind: str, port: int, run_id: int, out: Path) -> dict:
         if len(data) < HEADER_BYTES:
             foreign += 1
             continue
-        magic, version, _d, _f, rid, seq, send_ns = unpack_from(data)
+        magic, version, _d, flags, rid, seq, send_ns = unpack_from(data)
         if magic != MAGIC or version != VERSION or rid != run_id:
             foreign += 1
+            continue
+        if flags & FLAG_WARMUP:
+            warmups += 1
             continue
         if not recv_ns:
             no_stamp += 1
@@ -284,8 +342,8 @@ def run_receiver(bind: str, port: int, run_id: int, out: Path) -> dict:
         toss.append(tos)
     sock.close()
     _write_records(out.with_suffix(".bin"), [seqs, sends, recvs, toss])
-    result = {"received": len(seqs), "foreign": foreign, "rxq_overflow": overflow,
-              "no_kernel_timestamp": no_stamp}
+    result = {"received": len(seqs), "foreign": foreign, "warmups": warmups,
+              "rxq_overflow": overflow, "no_kernel_timestamp": no_stamp}
     _write_json(out, result)
     return result
 
@@ -436,6 +494,8 @@ def main(argv: list[str]) -> int:
                    help="CLOCK_REALTIME ns of the first send, or 'stdin' to be told")
     s.add_argument("--bind")
     s.add_argument("--dscp", type=int, default=0)
+    s.add_argument("--warmup-s", type=float, default=5.0,
+                   help="longest wait for the receiver's address to resolve")
     s.add_argument("--out", type=Path, required=True)
     r = sub.add_parser("recv")
     r.add_argument("--bind", required=True)
@@ -451,7 +511,7 @@ def main(argv: list[str]) -> int:
     if a.kind == "send":
         start_ns = None if a.start_ns == "stdin" else int(a.start_ns)
         run_sender(a.dst, a.port, a.direction, a.run_id, a.rate_pps, a.count, a.size,
-                   start_ns, a.out, a.bind, a.dscp)
+                   start_ns, a.out, a.bind, a.dscp, a.warmup_s)
     elif a.kind == "recv":
         run_receiver(a.bind, a.port, a.run_id, a.out)
     else:

@@ -514,12 +514,15 @@ def _tail(log: Path) -> str:
 
 
 def start_generators(specs: Sequence[GeneratorSpec], state_dir: Path, *,
-                     drain_s: float = 1.0, label: str = DEFAULT_LABEL) -> TrafficHandle:
+                     drain_s: float = 1.0, label: str = DEFAULT_LABEL,
+                     warmup_s: float = 5.0) -> TrafficHandle:
     """Start every sink (and wait until each listens), then every generator.
 
     Pids are recorded in ``<state_dir>/traffic/<label>/processes.json`` as each process
     starts, so a crash half-way leaves a record ``stop_recorded`` can act on. Traffic
-    already running under the same label is an error (stop it first).
+    already running under the same label is an error (stop it first). ``warmup_s``:
+    how long a UDP generator may wait for its sink's address (ARP crosses the impaired
+    channels) before it says ready.
     """
     d = traffic_dir(Path(state_dir), label)
     if any(_alive(r) for r in _load_records(d)):
@@ -557,7 +560,8 @@ def start_generators(specs: Sequence[GeneratorSpec], state_dir: Path, *,
             argv = [*_python_argv(), "gen", "--kind", spec.kind, "--dst", spec.destination.address,
                     "--port", str(spec.port), "--bind", spec.source.address, "--size",
                     str(spec.size_bytes), "--dscp", str(spec.dscp), "--seed", str(spec.seed),
-                    "--start-s", repr(spec.start_s), "--stats", str(stats)]
+                    "--start-s", repr(spec.start_s), "--warmup-s", repr(warmup_s),
+                    "--stats", str(stats)]
             if spec.rate_pps is not None:
                 argv += ["--rate-pps", repr(spec.rate_pps)]
             if spec.rate_bit_s is not None:
@@ -568,7 +572,8 @@ def start_generators(specs: Sequence[GeneratorSpec], state_dir: Path, *,
             record(spec, "generator", proc, stats, spec.source.netns)
             generators.append((spec, proc, log))
         for spec, proc, log in generators:
-            _wait_ready(proc, f"generator {spec.name!r} on {spec.source.name}", log)
+            _wait_ready(proc, f"generator {spec.name!r} on {spec.source.name}", log,
+                        timeout_s=30.0 + warmup_s)
         # One t0 for all, a little ahead so every generator has read it in time.
         t0 = time.time_ns() + 50_000_000
         for _spec, proc, _log in generators:
@@ -636,8 +641,9 @@ def start_traffic(testbed: Any, profile: Profile, *, seed: int | None = None,
     """
     st = _testbed_state(testbed)
     specs = plan_traffic(profile, hosts_of(st), seed)
+    drain_s = drain_time_s(profile.forward, profile.backward)
     return start_generators(specs, state_dir or st.ports.state_dir, label=label,
-                            drain_s=drain_time_s(profile.forward, profile.backward))
+                            drain_s=drain_s, warmup_s=3.0 + 4.0 * drain_s)
 
 
 def stop_for_teardown(state_dir: Path) -> list[str]:

@@ -3,7 +3,8 @@
 ``python -m nmpc_testbed.lab.trafficgen gen|sink ...``, each started inside its host's
 namespace by ``nmpc_testbed.lab.traffic`` (which documents kinds, rates and records).
 
-- ``gen``: connects (TCP: to its sink, before saying ready), prints ``ready``, reads
+- ``gen``: connects (TCP: to its sink; UDP: resolves the sink's address with warm-up
+  datagrams its sink does not count, ``probe.warm_up``), prints ``ready``, reads
   ``start NS`` (CLOCK_REALTIME) on stdin, waits its own ``--start-s`` past that and
   sends until SIGTERM. UDP paces with absolute deadlines (the n-th send time after t0),
   sending everything due at each wake-up; above ``BATCH_ABOVE_PPS`` it sleeps at least
@@ -37,6 +38,8 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
+from nmpc_testbed.lab.probe import warm_up
+
 KINDS = ("udp-cbr", "udp-poisson", "udp-onoff", "tcp-bulk")
 TCP_CHUNK_BYTES = 64 * 1024
 BATCH_ABOVE_PPS = 5_000.0
@@ -47,6 +50,7 @@ STATS_EVERY_S = 0.5
 # Payload header of a UDP generator's datagram: magic, seq, send time (CLOCK_REALTIME ns).
 TRAFFIC_HEADER = struct.Struct("!4sQq")
 TRAFFIC_MAGIC = b"NTTR"
+WARMUP_MAGIC = b"NTTW"  # a generator's warm-up datagram: sinks do not count it
 _SO_RCVBUFFORCE = 33
 _SO_SNDBUFFORCE = 32
 _IP_RECVTOS = 13
@@ -158,7 +162,8 @@ def _sleep_until_wall(t_ns: int, stop: _Stop) -> None:
 
 def run_udp_generator(kind: str, dst: str, port: int, size: int, rate_pps: float,
                       on_s: float | None, off_s: float | None, dscp: int, seed: int,
-                      start_s: float, stats_path: Path, bind: str | None = None) -> None:
+                      start_s: float, stats_path: Path, bind: str | None = None,
+                      warmup_s: float = 5.0) -> None:
     """Send until SIGTERM on the schedule of ``kind``, ``start_s`` after the start word."""
     _low_timer_slack()
     stop = _Stop()
@@ -169,10 +174,11 @@ def run_udp_generator(kind: str, dst: str, port: int, size: int, rate_pps: float
     if bind:
         sock.bind((bind, 0))
     sock.connect((dst, port))
+    resolved = warm_up(sock, dst, WARMUP_MAGIC, warmup_s)
     t0_ns = _await_start(start_s)
     stats = _Stats(stats_path, role="generator", kind=kind, sent=0, bytes=0,
                    started_wall_ns=t0_ns, elapsed_s=0.0, errors={}, late_mean_s=0.0,
-                   late_max_s=0.0)
+                   late_max_s=0.0, neighbour_resolved=resolved)
     stats.maybe_write(time.monotonic())
     buf = bytearray(size)
     header = TRAFFIC_HEADER.size <= size
@@ -344,6 +350,8 @@ def run_udp_sink(bind: str, port: int, stats_path: Path) -> None:
             update()
             stats.maybe_write(time.monotonic())
             continue
+        if data[:4] == WARMUP_MAGIC:
+            continue
         now = time.time_ns()
         if not first:
             first = now
@@ -445,6 +453,8 @@ def main(argv: list[str]) -> int:
     g.add_argument("--seed", type=int, default=0)
     g.add_argument("--start-s", type=float, default=0.0,
                    help="seconds after the 'start NS' line on stdin")
+    g.add_argument("--warmup-s", type=float, default=5.0,
+                   help="longest wait for the sink's address to resolve (UDP)")
     g.add_argument("--stats", type=Path, required=True)
     s = sub.add_parser("sink")
     s.add_argument("--protocol", choices=("udp", "tcp"), required=True)
@@ -460,7 +470,7 @@ def main(argv: list[str]) -> int:
         if a.rate_pps is None:
             parser.error(f"--rate-pps is required for {a.kind}")
         run_udp_generator(a.kind, a.dst, a.port, a.size, a.rate_pps, a.on_s, a.off_s, a.dscp,
-                          a.seed, a.start_s, a.stats, a.bind)
+                          a.seed, a.start_s, a.stats, a.bind, a.warmup_s)
     return 0
 
 

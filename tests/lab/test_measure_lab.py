@@ -110,6 +110,25 @@ def test_measure_counts_duplicates(testbed_name: str, engine: str) -> None:
     assert r.backward.stats.duplicates == 0, text
 
 
+def test_first_probes_do_not_wait_for_address_resolution(testbed_name: str,
+                                                         engine: str) -> None:
+    # Right after `up` no host knows the other's MAC. ARP crosses the impaired ports
+    # (netem delays every frame), so without the senders' warm-up the first probes wait
+    # in the neighbour queue (or overflow it: loss): measured in the UML guest with the
+    # warm-up off, they came 300 ms late. Stalls of a busy guest stay well under 200 ms.
+    profile = _profile({"delay_ms": 300}, {"delay_ms": 300})
+    topology.build(TWO_HOST, profile, testbed_name, engine)
+    try:
+        r = measure(testbed_name, rate_pps=RATE_PPS[engine], count=300, size=64)
+    finally:
+        topology.teardown(testbed_name)
+    text = format_report(r)
+    for d in (r.forward, r.backward):
+        assert d.stats.lost == 0, text
+        assert d.comparison.delay_error_max_s < 0.200, text
+    assert not any("not resolved" in n for n in r.notes), text
+
+
 def test_measure_command_prints_json(testbed_name: str, any_engine: str) -> None:
     topology.build(TWO_HOST, _profile({"delay_ms": 15}, {"delay_ms": 25}), testbed_name,
                    any_engine)
