@@ -159,9 +159,10 @@ def test_close_stops_the_robot_and_ends_the_script(mock):
     time.sleep(0.1)
     robot.close()
     robot.close()  # idempotent
-    stats = mock.query_stats()
-    assert stats["program_ends"] == {"stopScript": 1}
-    assert stats["commands"]["speed_stop"] == 1
+    wait_until(lambda: mock.query_stats()["program_ends"] == {"stopScript": 1}, 2.0,
+               "the script ended by stopScript")
+    wait_until(lambda: mock.query_stats()["clients"]["rtde_open"] == 0, 2.0, "disconnected")
+    assert mock.query_stats()["commands"]["speed_stop"] == 1
     with pytest.raises(RobotError, match="closed"):
         robot.read_state()
 

@@ -76,7 +76,7 @@ def test_receive_streams_the_robot_state_at_500_hz(mock, receive):
 def test_control_interface_starts_the_program(mock, receive, control):
     assert control.isConnected()
     assert control.isProgramRunning()
-    assert receive.getRuntimeState() == 2  # PLAYING
+    wait_until(lambda: receive.getRuntimeState() == 2, 2.0, "PLAYING on the receive stream")
     stats = mock.query_stats()
     assert stats["scripts"]["programs"] == 1
 
@@ -242,8 +242,7 @@ def test_stats_and_trace_are_complete_after_sigterm(mock, receive, control):
     assert stats["final"] is True
     ticks = stats["ticks"]
     assert ticks["ticks"] > 100
-    assert ticks["clock_gaps"] == 0
-    assert ticks["interval_median_ms"] == pytest.approx(2.0, abs=0.1)
+    assert ticks["clock_gaps"] == 0  # (timing itself is benchmarks/bench_urmock.py's job)
     assert stats["commands"]["speedj"] >= 1 and stats["commands"]["speed_stop"] == 1
     assert stats["clients"]["rtde_connected"] == 2
     with mock.trace_path.open() as f:
