@@ -244,6 +244,31 @@ def cpu_seconds(pid: int) -> float:
 # --------------------------------------------------------------------------- benchmark
 
 
+_MACHINE_PROBE = """
+import ctypes, os, select, time
+ctypes.CDLL(None).prctl(29, 1, 0, 0, 0)
+os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
+late = n = 0
+end = time.monotonic() + {seconds}
+while time.monotonic() < end:
+    due = time.monotonic_ns() + 500_000
+    select.select([], [], [], 0.0005)
+    late += time.monotonic_ns() - due > 500_000
+    n += 1
+print(late / n)
+"""
+
+
+def machine_late_fraction(seconds: float = 1.0) -> float:
+    """How often a bare SCHED_FIFO sleeper (0.5 ms sleeps) wakes over 0.5 ms late, now.
+
+    The consumer cannot be more punctual than this; a busy machine shows here first.
+    """
+    done = subprocess.run([sys.executable, "-c", _MACHINE_PROBE.format(seconds=seconds)],
+                          capture_output=True, text=True, check=True)
+    return float(done.stdout)
+
+
 def consumer_pid(tb) -> int:
     from nmpc_testbed.lab.userspace import PID_FILE
 
@@ -264,6 +289,8 @@ def main() -> list:
     goals = []
     print("profile: forward 100 ms + 5 % loss, backward 200 ms + 5 % loss; probes both "
           "ways at once, 64-byte UDP payloads; one clock (exact one-way delays)")
+    print(f"machine: load average {os.getloadavg()[0]:.2f}; a bare SCHED_FIFO sleeper wakes "
+          f">0.5 ms late {100 * machine_late_fraction(2.0):.2f} % of the time")
     with testbed(load_topology("two-host"), profile, name=f"bu{os.getpid() % 10000}",
                  engine="userspace") as tb:
         from nmpc_testbed.lab.shaping import engine_by_name
@@ -277,7 +304,9 @@ def main() -> list:
             print(f"-- {rate} pps x {count} each way at once ({2 * rate} pps through the "
                   f"consumer): consumer CPU {run.cpu_pct:.1f} % of one core over "
                   f"{run.window_s:.1f} s; health ok={health['ok']}, overruns "
-                  f"{health.get('overruns')}")
+                  f"{health.get('overruns')}, releases >0.5 ms late so far "
+                  f"{health.get('late_releases')} (worst {health.get('max_late_ms')} ms); "
+                  f"load average {os.getloadavg()[0]:.2f}")
             for r in run.results.values():
                 print("   " + r.summary())
             p99 = max(r.error_quantile_ms(0.99) for r in run.results.values())

@@ -36,14 +36,18 @@ EARLY_TOL_MS = 1.0
 P90_TOL_MS = 10.0
 
 
+def _bench():
+    if str(ROOT) not in sys.path:
+        sys.path.insert(0, str(ROOT))
+    return importlib.import_module("benchmarks.bench_userspace")
+
+
 @pytest.fixture(scope="module")
 def bench():
     ok, why = us.UserspaceEngine.available()
     if not ok:
         pytest.skip(f"userspace engine cannot run here: {why}")
-    if str(ROOT) not in sys.path:
-        sys.path.insert(0, str(ROOT))
-    return importlib.import_module("benchmarks.bench_userspace")
+    return _bench()
 
 
 _names = iter(range(1000))
@@ -103,28 +107,6 @@ def _assert_loss(r, prob: float, profile: str) -> None:
         f"{r.direction} loss {r.loss:.4f}, asked {prob} +- 3 sigma ({3 * sigma:.4f}); {profile}")
 
 
-MACHINE_PROBE = """
-import ctypes, os, select, time
-ctypes.CDLL(None).prctl(29, 1, 0, 0, 0)
-os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
-late = n = 0
-end = time.monotonic() + 1.0
-while time.monotonic() < end:
-    due = time.monotonic_ns() + 500_000
-    select.select([], [], [], 0.0005)
-    late += time.monotonic_ns() - due > 500_000
-    n += 1
-print(late / n)
-"""
-
-
-def machine_late_fraction() -> float:
-    """How often a bare SCHED_FIFO sleeper wakes over 0.5 ms late here, right now."""
-    done = subprocess.run([sys.executable, "-c", MACHINE_PROBE], capture_output=True,
-                          text=True, check=True)
-    return float(done.stdout)
-
-
 def on_time(make_testbed, table: dict, measure, attempts: int = 3):
     """Build a testbed and measure on it; on a fresh one again while the consumer says it
     was not scheduled on time (more than 1 % of its releases over 0.5 ms late).
@@ -147,7 +129,7 @@ def on_time(make_testbed, table: dict, measure, attempts: int = 3):
         if late <= 0.01:
             return tb, result, note
         if attempt == attempts - 1:
-            machine = machine_late_fraction()
+            machine = _bench().machine_late_fraction()
             if machine > 0.01:
                 note += (f"; overloaded: a bare SCHED_FIFO sleeper wakes late "
                          f"{100 * machine:.1f} % of the time here now")
