@@ -33,6 +33,7 @@ those from a named testbed.
 from __future__ import annotations
 
 import contextlib
+import importlib.util
 import math
 import os
 import secrets
@@ -455,7 +456,8 @@ class _Proc:
             else:
                 self.popen = run_in_netns(netns, argv, **kwargs)
         except FileNotFoundError:
-            raise LabError(f"{role}: network namespace {netns!r} does not exist") from None
+            what = f"network namespace {netns!r}" if netns else f"program {argv[0]!r}"
+            raise LabError(f"{role}: {what} does not exist") from None
         finally:
             kwargs["stderr"].close()
 
@@ -580,6 +582,9 @@ def run_probes(setup: MeasureSetup, rate_pps: float = DEFAULT_RATE_PPS,
                            f"{wire.MAX_PAYLOAD} bytes of UDP payload)")
     if capture and not (setup.switch_netns and setup.controller_port and setup.plant_port):
         raise LabError("--capture needs the testbed's switch namespace and bridge ports")
+    if capture and importlib.util.find_spec("scapy") is None:
+        raise LabError("--capture needs scapy, which is not installed: "
+                       "pip install 'nmpc-testbed[capture]' (scripts/bootstrap.sh does)")
     own_dir = work_dir is None
     tmp = Path(tempfile.mkdtemp(prefix="nmpc-measure-")) if own_dir else Path(work_dir)
     tmp.mkdir(parents=True, exist_ok=True)
