@@ -108,6 +108,19 @@ def _load() -> str:
         return " ".join(f.read().split()[:3])
 
 
+def _cpu_times() -> list[int]:
+    """user nice system idle iowait irq softirq steal, all CPUs (from /proc/stat)."""
+    with open("/proc/stat") as f:
+        return [int(v) for v in f.readline().split()[1:9]]
+
+
+def _steal_pct(before: list[int], after: list[int]) -> float:
+    # Time the hypervisor gave our vCPUs to someone else: no guest process runs then,
+    # whatever its priority, so every tick in it is late.
+    d = [b - a for a, b in zip(before, after, strict=True)]
+    return 100.0 * d[7] / max(1, sum(d))
+
+
 def main() -> list[Goal]:
     from nmpc_testbed.robot.urmock import MockProcess, pick_loopback_address
 
@@ -115,6 +128,7 @@ def main() -> list[Goal]:
     mock = MockProcess(pick_loopback_address(), trace_path=work / "trace.csv",
                        stats_path=work / "stats.json", log_path=work / "mock.log")
     print(f"load average before: {_load()}  (work dir {work})")
+    cpu_before = _cpu_times()
     mock.start()
     watcher = _Watcher(mock.address)
     watcher.start()
@@ -142,7 +156,9 @@ def main() -> list[Goal]:
     wire_gaps = int(np.sum(np.abs(np.diff(wire) - 0.002) > 1e-9))
     lat_ms = np.array(client["latencies_s"]) * 1e3
 
-    print(f"load average after: {_load()}; mock notes: {stats['notes']}")
+    steal = _steal_pct(cpu_before, _cpu_times())
+    print(f"load average after: {_load()}; CPU stolen by the hypervisor during the run: "
+          f"{steal:.0f} %; mock notes: {stats['notes']}")
     print(f"mock: {ticks['ticks']} ticks in {stats['wall_time_s']:.1f} s, "
           f"cpu {stats['cpu_fraction'] * 100:.1f} % of a core")
     print(f"  tick interval median {ticks['interval_median_ms']:.3f}  p99 "
