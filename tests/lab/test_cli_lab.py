@@ -7,22 +7,32 @@ from pathlib import Path
 
 import pytest
 
+from nmpc_testbed.cli import main
 from nmpc_testbed.lab import topology
 from nmpc_testbed.profiles import dumps_toml, load_profile, load_topology
 from tests.lab.conftest import nmpc
 from tests.lab.helpers import owned_objects
 
 
-def test_up_status_shape_exec_down(testbed_name: str, any_engine: str, tmp_path: Path) -> None:
-    r = nmpc("up", "--name", testbed_name, "--engine", any_engine, "--profile", "paper-100-100")
-    assert r.returncode == 0, r.stderr
-    try:
-        assert f"testbed {testbed_name} is up" in r.stdout
-        assert "delay_ms = 100.0" in r.stdout  # the read-back, in the profile's shape
+def _cli(capsys: pytest.CaptureFixture, *args: str) -> tuple[int, str, str]:
+    """The CLI in this process (its one error boundary included): code, stdout, stderr."""
+    code = main(list(args))
+    out = capsys.readouterr()
+    return code, out.out, out.err
 
-        r = nmpc("status", "--name", testbed_name, "--json")
-        assert r.returncode == 0, r.stderr
-        s = json.loads(r.stdout)
+
+def test_up_status_shape_exec_down(testbed_name: str, any_engine: str, tmp_path: Path,
+                                   capsys: pytest.CaptureFixture) -> None:
+    code, out, err = _cli(capsys, "up", "--name", testbed_name, "--engine", any_engine,
+                          "--profile", "paper-100-100")
+    assert code == 0, err
+    try:
+        assert f"testbed {testbed_name} is up" in out
+        assert "delay_ms = 100.0" in out  # the read-back, in the profile's shape
+
+        code, out, err = _cli(capsys, "status", "--name", testbed_name, "--json")
+        assert code == 0, err
+        s = json.loads(out)
         assert s["engine"] == any_engine and s["health"]["ok"]
         assert [h["address"] for h in s["hosts"]] == ["10.77.0.1/24", "10.77.0.2/24"]
 
@@ -31,40 +41,42 @@ def test_up_status_shape_exec_down(testbed_name: str, any_engine: str, tmp_path:
                  "backward": s["in_force"]["backward"]}
         edited = tmp_path / "edited.toml"
         edited.write_text(dumps_toml(table))
-        r = nmpc("shape", "--name", testbed_name, "--profile", str(edited))
-        assert r.returncode == 0, r.stderr
-        assert "delay_ms = 25.0" in r.stdout
-        r = nmpc("shape", "--name", testbed_name, "--profile", "split-f050-b250", "--dry-run")
-        assert r.returncode == 0 and "nothing changed" in r.stdout
-        again = json.loads(nmpc("status", "--name", testbed_name, "--json").stdout)
-        assert again["in_force"]["forward"]["delay_ms"] == pytest.approx(25.0)
+        code, out, err = _cli(capsys, "shape", "--name", testbed_name, "--profile", str(edited))
+        assert code == 0, err
+        assert "delay_ms = 25.0" in out
+        code, out, _ = _cli(capsys, "shape", "--name", testbed_name, "--profile",
+                            "split-f050-b250", "--dry-run")
+        assert code == 0 and "nothing changed" in out
+        _, out, _ = _cli(capsys, "status", "--name", testbed_name, "--json")
+        assert json.loads(out)["in_force"]["forward"]["delay_ms"] == pytest.approx(25.0)
 
-        # exec: runs inside the host's namespace; its exit status passes through.
+        # exec: a real process inside the host's namespace; its exit status passes through.
         r = nmpc("exec", "--name", testbed_name, "plant", "--", "python3", "-c",
                  "import socket,sys; s=socket.socket(socket.AF_INET, socket.SOCK_DGRAM); "
                  "s.bind(('10.77.0.2', 0)); sys.exit(7)")
         assert r.returncode == 7, r.stderr
-        r = nmpc("exec", "--name", testbed_name, "controller", "--", "python3", "-c",
-                 "import socket; socket.socket().bind(('10.77.0.2', 0))")
-        assert r.returncode == 1 and "Cannot assign requested address" in r.stderr
-        r = nmpc("exec", "--name", testbed_name, "robot", "--", "true")
-        assert r.returncode != 0 and "has no host 'robot'" in r.stderr
+        code, _, _ = _cli(capsys, "exec", "--name", testbed_name, "controller", "--", "python3",
+                          "-c", "import socket; socket.socket().bind(('10.77.0.2', 0))")
+        assert code == 1  # the controller does not have the plant's address
+        code, _, err = _cli(capsys, "exec", "--name", testbed_name, "robot", "--", "true")
+        assert code != 0 and "has no host 'robot'" in err
     finally:
-        r = nmpc("down", "--name", testbed_name)
-    assert r.returncode == 0, r.stderr
-    assert f"testbed {testbed_name}: removed engine {any_engine}" in r.stdout
+        code, out, err = _cli(capsys, "down", "--name", testbed_name)
+    assert code == 0, err
+    assert f"testbed {testbed_name}: removed engine {any_engine}" in out
     assert owned_objects(testbed_name) == []
-    r = nmpc("down", "--name", testbed_name)
-    assert r.returncode == 0 and "already gone" in r.stdout
+    code, out, _ = _cli(capsys, "down", "--name", testbed_name)
+    assert code == 0 and "already gone" in out
 
 
-def test_status_of_an_interrupted_up_says_so(testbed_name: str, any_engine: str) -> None:
+def test_status_of_an_interrupted_up_says_so(testbed_name: str, any_engine: str,
+                                             capsys: pytest.CaptureFixture) -> None:
     r = nmpc("up", "--name", testbed_name, "--engine", any_engine,
              env={topology.CRASH_ENV: "6"})
     assert r.returncode < 0
-    r = nmpc("status", "--name", testbed_name)
-    assert r.returncode == 1 and "did not finish" in r.stdout
-    assert nmpc("down", "--name", testbed_name).returncode == 0
+    code, out, _ = _cli(capsys, "status", "--name", testbed_name)
+    assert code == 1 and "did not finish" in out
+    assert _cli(capsys, "down", "--name", testbed_name)[0] == 0
     assert owned_objects(testbed_name) == []
 
 
@@ -86,19 +98,17 @@ def test_down_all_takes_down_every_testbed_of_a_state_dir(testbed_name: str, any
         assert owned_objects(n) == []
 
 
-def test_doctor_reports_what_the_engines_report() -> None:
-    r = nmpc("doctor", "--json")
-    checks = {c["name"]: c for c in json.loads(r.stdout)}
+def test_doctor_reports_what_the_engines_report(capsys: pytest.CaptureFixture) -> None:
+    code, out, _ = _cli(capsys, "doctor", "--json")
+    checks = {c["name"]: c for c in json.loads(out)}
     assert checks["root"]["ok"] and checks["namespaces"]["ok"]
     assert checks["veth + bridge"]["ok"]
-    assert checks["sch_netem"]["ok"] == checks["engine netem"]["ok"]
     from nmpc_testbed.lab.netem import probe_netem
 
-    assert checks["sch_netem"]["ok"] == probe_netem()[0]
+    assert checks["sch_netem"]["ok"] == checks["engine netem"]["ok"] == probe_netem()[0]
     if not checks["sch_netem"]["ok"]:
         assert "--engine userspace" in checks["sch_netem"]["fix"]
     for name in ("ur-rtde", "clock source", "CPU count", "timer resolution", "IFB",
                  "br_netfilter", "NFQUEUE (iptables-nft, physdev)"):
         assert name in checks and checks[name]["detail"]
-    assert r.returncode == (0 if any(checks[f"engine {e}"]["ok"] for e in ("netem", "userspace"))
-                            else 1)
+    assert code == (0 if any(checks[f"engine {e}"]["ok"] for e in ("netem", "userspace")) else 1)

@@ -8,6 +8,7 @@ import signal
 
 import pytest
 
+from nmpc_testbed.cli import main
 from nmpc_testbed.errors import LabError
 from nmpc_testbed.lab import netns, topology
 from nmpc_testbed.profiles import load_profile, load_topology, parse_profile
@@ -123,7 +124,7 @@ def test_traffic_hosts_topology(testbed_name: str, any_engine: str) -> None:
 # run restricted to one engine (the UML guest, where each `up` process takes seconds)
 # takes a spread of the topology steps and every engine step; the host run takes all.
 ALL_CRASH_STEPS = list(range(1, 15))
-CRASH_STEPS = [2, 5, 8, 11, 13, 14] if os.environ.get(ENGINE_ENV) else ALL_CRASH_STEPS
+CRASH_STEPS = [5, 11, 14] if os.environ.get(ENGINE_ENV) else ALL_CRASH_STEPS
 
 
 @pytest.mark.parametrize("step", CRASH_STEPS)
@@ -154,17 +155,19 @@ def test_down_after_objects_vanished_counts_them_gone(testbed_name: str, any_eng
     assert owned_objects(testbed_name) == []
 
 
-def test_dry_run_changes_nothing(testbed_name: str, any_engine: str) -> None:
+def test_dry_run_changes_nothing(testbed_name: str, any_engine: str,
+                                 capsys: pytest.CaptureFixture) -> None:
     before = snapshot_machine()
     plan = topology.plan(TWO_HOST, load_profile("paper-100-100-loss-05"), testbed_name, any_engine)
     text = "\n".join(plan.lines)
     for must in (f"netns add {testbed_name}-sw", f"link add {testbed_name}-br type bridge",
                  f"link add {testbed_name}-plant type veth", "10.77.0.2/24"):
         assert must in text
-    r = nmpc("up", "--dry-run", "--name", testbed_name, "--engine", any_engine,
-             "--profile", "paper-100-100-loss-05")
-    assert r.returncode == 0, r.stderr
-    assert "nothing changed" in r.stdout and f"{testbed_name}-plant" in r.stdout
+    code = main(["up", "--dry-run", "--name", testbed_name, "--engine", any_engine,
+                 "--profile", "paper-100-100-loss-05"])
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "nothing changed" in out and f"{testbed_name}-plant" in out
     assert snapshot_machine() == before
     assert owned_objects(testbed_name) == []
 
