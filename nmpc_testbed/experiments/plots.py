@@ -87,6 +87,20 @@ def plot_run(run_dir: Path, out: Path | None = None) -> Path:
     return out
 
 
+_METRIC_KEYS = {"ise_rad2", "rss_rad2", "phase_lag_s", "max_overshoot_pct", "stopped_fraction",
+                "u_rms_rad_s2", "status", "loop_overhead_median_ms", "loop_overhead_p99_ms", "error"}
+_UNITS = {"forward_delay_ms": "ms forward", "backward_delay_ms": "ms backward", "loss_pct": "% loss",
+          "delay_ms": "ms"}
+
+
+def _label(key: str, value: Any) -> str:
+    if key == "controller":
+        return str(value).upper()
+    if key in _UNITS:
+        return f"{value:g} {_UNITS[key]}" if isinstance(value, (int, float)) else f"{value} {_UNITS[key]}"
+    return f"{key} {value}"
+
+
 def _series_name(row: dict[str, Any], keys: tuple[str, ...]) -> str:
     return " ".join(str(row.get(k)).upper() if k == "controller" else f"{row.get(k)}"
                     for k in keys)
@@ -126,14 +140,17 @@ def plot_experiment(exp_dir: Path, out: Path | None = None) -> Path:
         if any(r.get("seed") is not None for r in rows) and info.get("repeats", 1) > 1:
             title += f"  (mean of {info['repeats']} seeds, bars: min..max)"
     else:
-        # Time responses of every run, overlaid (the paper's Fig. 5, 6, 10).
+        # Time responses of every run, overlaid (the paper's Fig. 5, 6, 10), each named
+        # by what differs between them.
+        varying = [k for k in rows[0] if k not in ("case", "seed", "resumed") and k not in _METRIC_KEYS
+                   and len({str(r.get(k)) for r in rows}) > 1]
         first = True
         for r in rows:
             cols = read_csv(exp_dir / r["case"] / "trace.csv")
             if first:
                 ax.plot(cols["t_s"], cols["q_ref_rad_0"], "k--", lw=1.2, label="reference")
                 first = False
-            label = r["case"]
+            label = ", ".join(_label(k, r[k]) for k in varying) or r["case"]
             ax.plot(cols["t_s"], cols["q_rad_0"], lw=1.2,
                     label=f"{label}: {'ISE' if metric == 'ise_rad2' else 'RSS'} {r[metric]:.4g} {unit}")
         ax.set_xlabel("time [s]")
