@@ -19,6 +19,7 @@ The floor is the unconstrained gain clipped to the bounds (what ``fallback-gain`
 
 from __future__ import annotations
 
+import os
 import time
 
 import numpy as np
@@ -44,20 +45,24 @@ def benchmark_states() -> list[tuple[float, np.ndarray, np.ndarray]]:
     return states
 
 
-def time_steps(mpc: Mpc, states: list) -> tuple[np.ndarray, list]:
-    """Per-step wall times [s] over PASSES passes, and the last pass's results."""
-    times = []
+def time_steps(mpc: Mpc, states: list) -> tuple[np.ndarray, np.ndarray, list]:
+    """Per-step wall and thread-CPU times [s] over PASSES passes, and the last pass's
+    results. The CPU time leaves out what other processes took from this one: on a
+    shared machine it shows what the step costs when the machine is quiet."""
+    wall, cpu = [], []
     results = []
     for p in range(PASSES):
         memory = None
         for t, x, ref in states:
+            c0 = time.thread_time()
             t0 = time.perf_counter()
             st = mpc.step(t, x, ref, memory)
-            times.append(time.perf_counter() - t0)
+            wall.append(time.perf_counter() - t0)
+            cpu.append(time.thread_time() - c0)
             memory = st.memory
             if p == PASSES - 1:
                 results.append(st)
-    return np.array(times), results
+    return np.array(wall), np.array(cpu), results
 
 
 def time_floor(mpc: Mpc, states: list) -> np.ndarray:
@@ -153,21 +158,27 @@ def _stats(times_s: np.ndarray) -> tuple[float, float, float]:
 
 
 def main() -> list[Goal]:
+    load = os.getloadavg()
     states = benchmark_states()
+    print(f"load average at start: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} (2 cores)")
     print(f"{len(states)} controller steps from 4 closed loops (sine, six-joint multistep; "
           f"no delay and 100+100 ms), {PASSES} passes, dt = {DT_S * 1e3:g} ms, N = {HORIZON}")
     daqp = Mpc.build(JointModel(), DT_S, horizon=HORIZON, solver="daqp")
     osqp = Mpc.build(JointModel(), DT_S, horizon=HORIZON, solver="osqp")
-    t_daqp, r_daqp = time_steps(daqp, states)
-    t_osqp, r_osqp = time_steps(osqp, states)
+    t_daqp, c_daqp, r_daqp = time_steps(daqp, states)
+    t_osqp, c_osqp, r_osqp = time_steps(osqp, states)
     t_floor = time_floor(daqp, states)
     exact, uncertified = exact_u0(states, [r_daqp, r_osqp])
     ok = ~np.isnan(exact)
     err_daqp = float(np.max(np.abs(np.array([s.u0 for s in r_daqp])[ok] - exact[ok])))
     err_osqp = float(np.max(np.abs(np.array([s.u0 for s in r_osqp])[ok] - exact[ok])))
 
-    print(f"{'':<22}{'median us':>10}{'p99 us':>10}{'max us':>10}")
+    print(f"{'wall time':<22}{'median us':>10}{'p99 us':>10}{'max us':>10}")
     for label, t in (("DAQP (+ shortcuts)", t_daqp), ("OSQP", t_osqp), ("clipped gain (floor)", t_floor)):
+        med, p99, mx = _stats(t)
+        print(f"{label:<22}{med:10.1f}{p99:10.1f}{mx:10.1f}")
+    print("thread CPU time (what the step costs without other processes):")
+    for label, t in (("DAQP (+ shortcuts)", c_daqp), ("OSQP", c_osqp)):
         med, p99, mx = _stats(t)
         print(f"{label:<22}{med:10.1f}{p99:10.1f}{mx:10.1f}")
     print(f"|u0 - exact| max: DAQP {err_daqp:.2e}, OSQP {err_osqp:.2e} "
