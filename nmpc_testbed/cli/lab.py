@@ -110,8 +110,10 @@ def register(app: typer.Typer) -> None:
                 typer.echo(f"testbed {r.name}: removed {', '.join(r.removed)}")
             if r.already_gone:
                 typer.echo(f"testbed {r.name}: already gone: {', '.join(r.already_gone)}")
+            for n in r.notes:
+                typer.echo(f"testbed {r.name}: note: {n}", err=True)
             for w in r.warnings:
-                typer.echo(f"testbed {r.name}: {w}", err=True)
+                typer.echo(f"testbed {r.name}: NOT removed: {w}", err=True)
             if r.warnings:
                 problems.append(r.name)
         if problems:

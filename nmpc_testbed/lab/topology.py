@@ -737,12 +737,15 @@ def _verify(name: str, ports: Ports, p: Plan) -> None:
 
 @dataclass(frozen=True, slots=True)
 class Teardown:
-    """What ``teardown`` did: objects removed, already gone, and what needs a human."""
+    """What ``teardown`` did: objects removed, already gone, notes (done, but worth
+    knowing), and warnings: what could not be removed, which the state file keeps for
+    the next ``down``."""
 
     name: str
     removed: tuple[str, ...] = ()
     already_gone: tuple[str, ...] = ()
     warnings: tuple[str, ...] = field(default_factory=tuple)
+    notes: tuple[str, ...] = field(default_factory=tuple)
 
 
 def teardown(name: str, state_dir: Path = STATE_DIR) -> Teardown:
@@ -782,11 +785,12 @@ def _teardown_locked(name: str, state_dir: Path) -> Teardown:
         ports: Ports | None = make_ports(name, topology, state_dir)
     except (KeyError, ProfileError):
         ports = None
+    notes: list[str] = []
     for obj in reversed(list(data.get("objects", []))):
         what = _describe(obj)
         try:
-            done = _remove_object(obj, ports, warnings)
-        except Exception as e:  # keep going: the rest must still go
+            done = _remove_object(obj, ports, notes)
+        except Exception as e:  # keep going: the rest must still go; the file keeps it
             warnings.append(f"{what}: {e}")
             continue
         (removed if done else gone).append(what)
@@ -794,12 +798,11 @@ def _teardown_locked(name: str, state_dir: Path) -> Teardown:
         data["objects"] = [o for o in data["objects"] if o != obj]
         sf.save()
     if warnings:
-        sf.save()
-        return Teardown(name, tuple(removed), tuple(gone), tuple(warnings))
+        return Teardown(name, tuple(removed), tuple(gone), tuple(warnings), tuple(notes))
     path.unlink(missing_ok=True)
     with contextlib.suppress(FileNotFoundError):
         shutil.rmtree(engine_dir(name, state_dir))
-    return Teardown(name, tuple(removed), tuple(gone), ())
+    return Teardown(name, tuple(removed), tuple(gone), (), tuple(notes))
 
 
 def _describe(obj: Mapping[str, Any]) -> str:
@@ -817,8 +820,8 @@ def _describe(obj: Mapping[str, Any]) -> str:
     return f"unknown object {dict(obj)!r}"
 
 
-def _remove_object(obj: Mapping[str, Any], ports: Ports | None, warnings: list[str]) -> bool:
-    """Remove one recorded object; False if it was already gone."""
+def _remove_object(obj: Mapping[str, Any], ports: Ports | None, notes: list[str]) -> bool:
+    """Remove one recorded object; False if it was already gone. Raises if it cannot."""
     kind = obj.get("kind")
     if kind == "engine":
         if ports is None:
@@ -844,24 +847,24 @@ def _remove_object(obj: Mapping[str, Any], ports: Ports | None, warnings: list[s
         netns_name = str(obj["name"])
         pids = ns.pids_in_netns(netns_name)
         if pids:
-            warnings.append(f"netns {netns_name}: processes still inside (pids "
-                            f"{', '.join(map(str, pids))}) keep its network alive after removal")
+            notes.append(f"netns {netns_name}: processes still inside (pids "
+                         f"{', '.join(map(str, pids))}) keep its network alive after removal; "
+                         "they are not the testbed's to stop")
         return ns.remove_netns(netns_name)
     if kind == "nic":
-        return _give_back_nic(obj, ports, warnings)
+        return _give_back_nic(obj, ports, notes)
     if kind == "home":
         # Only the name goes; the namespace is where this machine's network lives.
         return ns.remove_netns(str(obj["name"]))
     raise LabError(f"unknown object kind {kind!r} in the state file")
 
 
-def _give_back_nic(obj: Mapping[str, Any], ports: Ports | None,
-                   warnings: list[str]) -> bool:
+def _give_back_nic(obj: Mapping[str, Any], ports: Ports | None, notes: list[str]) -> bool:
     ifname = str(obj["ifname"])
     origin = str(obj["origin_netns"])
     if not ns.netns_exists(origin):
-        warnings.append(f"NIC {ifname}: its namespace {origin} is gone; cannot give it back")
-        return False
+        raise LabError(f"its namespace {origin} is gone: cannot give it back (make it "
+                       "again, or drop this object from the state file by hand)")
     moved = False
     sw = ports.switch_netns if ports else None
     if sw and ns.netns_exists(sw):
@@ -879,8 +882,8 @@ def _give_back_nic(obj: Mapping[str, Any], ports: Ports | None,
     with _iproute(origin) as ipr:
         index = _lookup(ipr, ifname)
         if index is None:
-            warnings.append(f"NIC {ifname} is nowhere to be found (a veth standing in for a "
-                            "NIC dies with the switch namespace)")
+            notes.append(f"NIC {ifname} is nowhere to be found (a veth standing in for a "
+                         "NIC dies with the switch namespace)")
             return False
         if obj.get("mtu"):
             ipr.link("set", index=index, mtu=int(obj["mtu"]))
@@ -904,7 +907,7 @@ def _give_back_nic(obj: Mapping[str, Any], ports: Ports | None,
                 ipr.route("add", **spec)
             except Exception as e:
                 if _errno_of(e) != errno.EEXIST:
-                    warnings.append(f"NIC {ifname}: route {r['dst']} not restored: {e}")
+                    notes.append(f"NIC {ifname}: route {r['dst']} not restored: {e}")
     return moved
 
 

@@ -185,3 +185,16 @@ def test_failed_up_unwinds(testbed_name: str, any_engine: str) -> None:
         assert not netns.netns_exists(f"{testbed_name}-sw")
     finally:
         netns.remove_netns(squatter)
+
+
+def test_down_with_a_process_still_inside_notes_it(testbed_name: str, any_engine: str) -> None:
+    topology.build(TWO_HOST, load_profile("none"), testbed_name, any_engine)
+    proc = topology.run_in_host(testbed_name, "plant", ["sleep", "60"])
+    try:
+        report = topology.teardown(testbed_name)
+        assert report.warnings == ()
+        assert any(str(proc.pid) in n and f"{testbed_name}-plant" in n for n in report.notes)
+        assert owned_objects(testbed_name) == []
+    finally:
+        proc.kill()
+        proc.wait()
