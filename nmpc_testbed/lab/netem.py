@@ -24,6 +24,8 @@ Layout per direction (``Impairment.path``):
 - ``egress``: netem, handle 1:, as the root qdisc of the port toward the receiver;
 - ``ingress``: an ``ingress`` qdisc on the sender's port whose matchall filter
   redirects every packet to the direction's IFB device, whose root qdisc is netem.
+A live change of ``path`` puts the new netem in place before removing the old one, so
+for that moment packets may pass both (never neither).
 """
 
 from __future__ import annotations

@@ -542,8 +542,10 @@ def plan(topology: Topology, profile: Profile, name: str = DEFAULT_NAME,
     for h in topology.hosts:
         if h.nic:
             snap = nics[h.name]
+            source = (f"this namespace, named {origin} while the NIC is lent"
+                      if origin == home_netns(name) else f"namespace {origin}")
             lines.append(f"link set {h.nic} netns {switch_netns(name)} (from "
-                         f"{origin or 'the host namespace'}; down gives back mtu {snap['mtu']}, "
+                         f"{source}; down gives back mtu {snap['mtu']}, "
                          f"{'up' if snap['up'] else 'down'}, addresses "
                          f"{', '.join(snap['addresses']) or 'none'}); master {bridge_name(name)}; up"
                          f"  # {h.role} {h.name} at {h.address.ip} (physical)")
@@ -579,6 +581,13 @@ def build(topology: Topology, profile: Profile, name: str = DEFAULT_NAME,
                        f"was left {old.status!r} (its `up` or `down` did not finish)")
                 raise LabError(f"testbed {name!r} {how}; `nmpc-testbed down --name {name}` "
                                "first, or use --replace")
+            # Check the new one first, so bad files leave the old testbed running; only
+            # NICs cannot be checked while the old testbed still holds them.
+            try:
+                plan(topology, profile, name, engine, state_dir)
+            except ProfileError as e:
+                if not (e.field.endswith(".nic") and any(h.nic for h in topology.hosts)):
+                    raise
             _teardown_locked(name, state_dir)
         p = plan(topology, profile, name, engine, state_dir)
         ours = [switch_netns(name)] + [host_netns(name, h.name)

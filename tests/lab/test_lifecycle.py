@@ -198,3 +198,19 @@ def test_down_with_a_process_still_inside_notes_it(testbed_name: str, any_engine
     finally:
         proc.kill()
         proc.wait()
+
+
+def test_replace_with_a_bad_profile_keeps_the_old_testbed(testbed_name: str,
+                                                          any_engine: str) -> None:
+    from nmpc_testbed.errors import ProfileError
+
+    topology.build(TWO_HOST, _profile(10, 10), testbed_name, any_engine)
+    try:
+        bad = parse_profile({"forward": {"delay_ms": 10}, "traffic": [
+            {"name": "x", "kind": "udp-cbr", "from": "ctl", "to": "nobody", "rate_pps": 1}]},
+            "bad.toml")
+        with pytest.raises(ProfileError, match="traffic"):
+            topology.build(TWO_HOST, bad, testbed_name, any_engine, replace_existing=True)
+        assert topology.status(testbed_name)["health"]["ok"]
+    finally:
+        topology.teardown(testbed_name)
