@@ -348,7 +348,7 @@ class UserspaceEngine:
     def available(cls) -> tuple[bool, str]:
         if os.geteuid() != 0:
             return False, "needs root (NFQUEUE and namespaces); run as root"
-        missing = [t for t in (*IPTABLES, "iptables-nft-restore", "nsenter")
+        missing = [t for t in (*IPTABLES, *(f"{t}-restore" for t in IPTABLES), "nsenter")
                    if shutil.which(t) is None]
         if missing:
             return False, f"missing {', '.join(missing)} (apt-get install iptables util-linux)"
