@@ -88,6 +88,9 @@ def sim(
 
     exp, cases = _cases(experiment, controller, profile, horizon, compensation, solver, dt_ms,
                         watchdog_ms, seed, repeats, duration)
+    if exp.lab_only:
+        raise typer.BadParameter(f"{experiment} needs the lab (its background traffic has no model "
+                                 "in sim): use `nmpc-testbed run`", param_hint="EXPERIMENT")
     out = out or _default_out(experiment, "sim")
     with Progress(transient=True) as bar:
         task = bar.add_task(f"sim {experiment}", total=len(cases))
@@ -122,7 +125,7 @@ def run(
     exp, cases = _cases(experiment, controller, profile, horizon, compensation, solver, dt_ms,
                         watchdog_ms, seed, repeats, duration)
     if exp.sim_only:
-        raise typer.BadParameter(f"{experiment} runs in sim only")
+        raise typer.BadParameter(f"{experiment} runs in sim only", param_hint="EXPERIMENT")
     out = out or _default_out(experiment, "lab")
     created = False
     try:
@@ -221,6 +224,50 @@ def sweep(
     return 0
 
 
+def reproduce(
+    mode: str = typer.Option("sim", "--mode", help="sim (about 2 minutes) or lab (root; about 30 minutes)."),
+    out: Path = _OUT,
+    jobs: int = typer.Option(None, "--jobs", "-j", help="Parallel sim processes (default: CPU count)."),
+    robot: str = typer.Option("mock", "--robot", help="lab: mock or ur:ADDRESS."),
+    name: str = typer.Option("nt", "--name", help="lab: the testbed to use (brought up if it is not)."),
+    topology: str = typer.Option("two-host", "--topology", help="lab: topology of a testbed brought up."),
+    engine: str = typer.Option("auto", "--engine", help="lab: auto, netem or userspace."),
+    only: list[str] = typer.Option(None, "--only", help="Run only these experiments (repeat)."),
+) -> int:
+    """Run every experiment of the paper and write one report with the findings checked."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
+
+    from nmpc_testbed.experiments.reproduce import reproduce as run_all
+
+    if mode not in ("sim", "lab"):
+        raise typer.BadParameter(f"{mode!r}: expected sim or lab", param_hint="--mode")
+    out = out or _default_out("reproduce", mode)
+    created = False
+    if mode == "lab":
+        from nmpc_testbed.lab import topology as topo
+        from nmpc_testbed.profiles import load_profile, load_topology
+
+        try:
+            topo.load_state(name)
+        except Exception:
+            topo.build(load_topology(topology), load_profile("none"), name, engine)
+            created = True
+    try:
+        with Progress(TextColumn("{task.description}"), BarColumn(), TextColumn("{task.completed}/{task.total}"),
+                      TimeElapsedColumn(), transient=True) as bar:
+            task = bar.add_task("reproduce", total=None)
+            report = run_all(mode, out, jobs=jobs, lab={"testbed": name, "robot": robot},
+                             only=tuple(only) if only else None,
+                             progress=lambda e, d, t: bar.update(task, description=f"reproduce: {e}",
+                                                                 completed=d, total=t))
+    finally:
+        if created:
+            topo.teardown(name)
+    typer.echo(report.read_text().split("## Findings", 1)[-1])
+    typer.echo(f"report: {report} and {report.with_suffix('.html')}")
+    return 0
+
+
 def _settings_text(cases) -> str:
     s = cases[0].settings
     return f"dt = {s.dt_s * 1e3:g} ms, watchdog {s.watchdog_s * 1e3:g} ms, solver {s.solver}, {cases[0].duration_s:g} s"
@@ -302,4 +349,5 @@ def register(app: typer.Typer) -> None:
     app.command()(sim)
     app.command()(run)
     app.command()(sweep)
+    app.command()(reproduce)
     app.command()(report)

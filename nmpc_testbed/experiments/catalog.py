@@ -99,6 +99,9 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
                                  "compensation": c}}
                      for c in ("none", "paper", "sequence") for d in _STEPS_MS),
                x_key="forward_delay_ms", series=("compensation",), controllers=("mpc",)),
+    Experiment("traffic", "Fig. 7c",
+               "Background traffic on both sides: the delay comes from queueing (measured as RTT)",
+               "sine", None, "rss_rad2", ({"labels": {"traffic": "both-sides"}},), lab_only=True),
 )}
 
 EMPTY_PROFILE = parse_profile({"description": "no impairment"}, "<built-in>", "none")
