@@ -78,7 +78,8 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any, ClassVar
 
-from nmpc_testbed.channel import Channel
+from nmpc_testbed import channel as channel_module
+from nmpc_testbed.channel import Channel, distribution_table
 from nmpc_testbed.errors import LabError, NeedsRootError, ProfileError
 from nmpc_testbed.lab import nfqueue as nq
 from nmpc_testbed.lab.shaping import JITTER_SPREAD, Ports, auto_limit_packets
@@ -171,6 +172,15 @@ def min_hold_s(imp: Impairment) -> float:
     if imp.reorder > 0:
         return 0.0
     return max(0.0, imp.delay_s - JITTER_SPREAD.get(imp.distribution, 4.0) * imp.jitter_s)
+
+
+def delay_tables(*impairments: Impairment) -> dict[str, list[int]]:
+    """The jitter tables these impairments draw from, computed here (numpy, scipy) so the
+    consumer never imports those in its loop: a live change to a normal jitter would
+    otherwise stall every held packet for the import."""
+    names = {imp.distribution for imp in impairments
+             if imp.distribution != "uniform" and imp.jitter_s > 0}
+    return {name: list(distribution_table(name)) for name in sorted(names)}
 
 
 def kernel_queue_maxlen(limit_packets: int) -> int:
@@ -387,6 +397,7 @@ class UserspaceEngine:
             }
         return {"testbed": ports.testbed, "switch_netns": ports.switch_netns,
                 "bridge": ports.bridge, "seed": seed, "directions": directions,
+                "tables": delay_tables(forward, backward),
                 "paths": {"forward": forward.path, "backward": backward.path},
                 "release_lead_us": self.release_lead_us,
                 "release_quantum_us": self.release_quantum_us,
@@ -429,7 +440,8 @@ class UserspaceEngine:
                 raise LabError(f"the running userspace consumer has seed {old['seed']}; a "
                                f"live change cannot reseed it to {seed} (down and up again)")
             config = self._config(ports, forward, backward, old["seed"])
-            _control(state_dir, {"op": "reconfigure", "directions": config["directions"]})
+            _control(state_dir, {"op": "reconfigure", "directions": config["directions"],
+                                 "tables": config["tables"]})
             _write_atomic(state_dir / CONFIG_FILE, json.dumps(config, indent=1))
         else:
             if seed is None:
@@ -614,6 +626,10 @@ class Consumer:
         self.state_dir = state_dir
         config = json.loads((state_dir / CONFIG_FILE).read_text())
         self.seed = config["seed"]
+        # Channel looks its jitter tables up by name; in this process they come from the
+        # engine (config, reconfigure) instead of being computed with numpy and scipy.
+        self.tables = {k: tuple(v) for k, v in config.get("tables", {}).items()}
+        channel_module.distribution_table = self._table
         self.notes: list[str] = []
         self.directions: dict[int, _Direction] = {}
         self.limits: dict[int, int] = {}
@@ -1010,6 +1026,12 @@ class Consumer:
                 "max_late_ms": round((self.max_late_ns + LATE_NS) / 1e6, 3)
                 if self.late_releases else 0.0}
 
+    def _table(self, name: str) -> tuple[int, ...]:
+        try:
+            return self.tables[name]
+        except KeyError:
+            raise LabError(f"the engine sent no {name!r} jitter table") from None
+
     def _handle_early(self) -> None:
         """Packets that came while a config request waited for its ACK: theirs now."""
         early, self.nl.early = self.nl.early, []
@@ -1017,8 +1039,13 @@ class Consumer:
             self._handle(bytearray(data), len(data), time.monotonic_ns())
         self._flush()
 
-    def reconfigure(self, directions: Mapping[str, Any]) -> None:
+    def reconfigure(self, directions: Mapping[str, Any],
+                    tables: Mapping[str, list[int]] | None = None) -> None:
+        self.tables.update({k: tuple(v) for k, v in (tables or {}).items()})
         new = {name: impairment_from_json(directions[name]["impairment"]) for name in DIRECTIONS}
+        for imp in new.values():
+            if imp.distribution != "uniform" and imp.jitter_s > 0:
+                self._table(imp.distribution)  # refuse before anything changes
         limits = {d.queue: int(directions[d.name]["limit_packets"])
                   for d in self.directions.values()}
         for queue, limit in limits.items():
@@ -1071,7 +1098,7 @@ class Consumer:
             if op == "status":
                 return self.status()
             if op == "reconfigure":
-                self.reconfigure(request["directions"])
+                self.reconfigure(request["directions"], request.get("tables"))
                 return self.status()
             return {"ok": False, "error": f"unknown op {op!r} (ping, status, reconfigure)"}
         except Exception as e:  # noqa: BLE001 - a bad request must not kill the consumer

@@ -9,7 +9,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from nmpc_testbed.errors import ProfileError
+from nmpc_testbed.errors import LabError, ProfileError
 from nmpc_testbed.lab import nfqueue as nq
 from nmpc_testbed.lab import userspace as us
 from nmpc_testbed.lab.shaping import Ports, ShapingEngine, auto_limit_packets
@@ -156,21 +156,27 @@ class _FakeNl:
         self._pending = []
 
 
-def _consumer(tmp_path, forward: Impairment, backward: Impairment) -> us.Consumer:
+def _consumer(tmp_path, monkeypatch, forward: Impairment, backward: Impairment) -> us.Consumer:
     import json
 
+    from nmpc_testbed import channel
+
+    # The consumer points Channel's table lookup at its own tables (it is a process of
+    # its own); here the test's process gets the original back afterwards.
+    monkeypatch.setattr(channel, "distribution_table", channel.distribution_table)
     config = us.UserspaceEngine()._config(PORTS, forward, backward, seed=3)
     (tmp_path / us.CONFIG_FILE).write_text(json.dumps(config))
     return us.Consumer("nt-sw", tmp_path)
 
 
-def test_a_packet_read_during_a_live_change_gets_its_fate_under_the_old_settings(tmp_path):
+def test_a_packet_read_during_a_live_change_gets_its_fate_under_the_old_settings(tmp_path,
+                                                                                monkeypatch):
     import sys
 
     sys.path.insert(0, str(Path(__file__).parent))
     from test_nfqueue import kernel_packet
 
-    c = _consumer(tmp_path, Impairment(delay_s=0.2), Impairment(delay_s=0.2))
+    c = _consumer(tmp_path, monkeypatch, Impairment(delay_s=0.2), Impairment(delay_s=0.2))
     c.nl = _FakeNl([kernel_packet(1, 42, b"\x45" + b"\0" * 27, ts=None)])
     new = us.UserspaceEngine()._config(PORTS, Impairment(delay_s=0.02, limit_packets=50),
                                        Impairment(delay_s=0.2), seed=3)
@@ -185,7 +191,7 @@ def test_a_packet_read_during_a_live_change_gets_its_fate_under_the_old_settings
     assert release_ns - forward.last_arrival_ns == pytest.approx(0.2e9, abs=1e3)
 
 
-def test_loss_and_release_order_follow_the_channel(tmp_path):
+def test_loss_and_release_order_follow_the_channel(tmp_path, monkeypatch):
     import sys
 
     sys.path.insert(0, str(Path(__file__).parent))
@@ -193,8 +199,9 @@ def test_loss_and_release_order_follow_the_channel(tmp_path):
 
     from nmpc_testbed.channel import Channel
 
-    forward = Impairment(delay_s=0.01, loss=RandomLoss(0.3), jitter_s=0.005)
-    c = _consumer(tmp_path, forward, Impairment())
+    forward = Impairment(delay_s=0.01, loss=RandomLoss(0.3), jitter_s=0.005,
+                         distribution="pareto")
+    c = _consumer(tmp_path, monkeypatch, forward, Impairment())
     c.nl = _FakeNl([])
     c.real_minus_mono_ns = 0
     twin = Channel(forward, seed=us.direction_seed(3, "forward"),
@@ -219,3 +226,22 @@ def test_loss_and_release_order_follow_the_channel(tmp_path):
     ids = [struct.unpack_from(">II", accepts, m.offset + 24) for m in nq.split_messages(accepts)]
     assert [pid for _, pid in ids] == sorted(expected, key=lambda i: (expected[i], i))
     assert all(code == nq.NF_ACCEPT for code, _ in ids)
+
+
+def test_jitter_tables_come_from_the_engine_and_a_missing_one_changes_nothing(tmp_path,
+                                                                           monkeypatch):
+    from nmpc_testbed import channel
+
+    forward = Impairment(delay_s=0.05, jitter_s=0.01, distribution="normal")
+    c = _consumer(tmp_path, monkeypatch, forward, Impairment())
+    assert c.directions[1].channel._table == channel.distribution_table("normal")
+    assert channel.distribution_table is not c._table or "normal" in c.tables
+    c.nl = _FakeNl([])
+    change = us.UserspaceEngine()._config(
+        PORTS, Impairment(delay_s=0.05, jitter_s=0.01, distribution="pareto"), Impairment(),
+        seed=3)
+    with pytest.raises(LabError, match="pareto"):
+        c.reconfigure(change["directions"])  # no tables sent
+    assert c.directions[1].channel.impairment == forward
+    c.reconfigure(change["directions"], change["tables"])
+    assert c.directions[1].channel.impairment.distribution == "pareto"
