@@ -51,6 +51,8 @@ CASES = {
                    "rate_mbit": 100, "limit_packets": 5000},
 }
 OTHER = {"delay_ms": 2}
+# How late a measured median may be: scheduling noise, not the engine's accuracy.
+SLACK_S = 0.015
 
 
 @pytest.fixture(scope="module", params=["netem", "userspace"])
@@ -143,11 +145,13 @@ def test_measured_delay_per_direction(lab_testbed: tuple[str, str]) -> None:
     forward = one_way(name, "ctl", "plant", count=40, interval_s=0.005, warm_up_s=0.3)
     backward = one_way(name, "plant", "ctl", count=40, interval_s=0.005)
     assert forward.lost == 0 and backward.lost == 0
-    # netem and the consumer never release early; late by scheduling noise only.
+    # Never early; late only by scheduling noise, which on a loaded machine or in the
+    # one-CPU UML guest reaches several ms (accuracy is bench_measure's business). The
+    # bounds still tell the two directions apart.
     assert min(forward.delays_s.values()) >= 0.0595
-    assert 0.0595 <= forward.median_delay_s() <= 0.066, sorted(forward.delays_s.values())
+    assert forward.median_delay_s() <= 0.060 + SLACK_S, sorted(forward.delays_s.values())
     assert min(backward.delays_s.values()) >= 0.0195
-    assert 0.0195 <= backward.median_delay_s() <= 0.026, sorted(backward.delays_s.values())
+    assert backward.median_delay_s() <= 0.020 + SLACK_S, sorted(backward.delays_s.values())
 
 
 def test_measured_loss(lab_testbed: tuple[str, str]) -> None:

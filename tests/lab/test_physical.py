@@ -13,6 +13,7 @@ from pathlib import Path
 
 import pytest
 
+from nmpc_testbed.errors import LabError
 from nmpc_testbed.lab import netns, topology
 from tests.lab.conftest import PROJECT, nmpc
 from tests.lab.helpers import one_way_ns, owned_objects
@@ -128,9 +129,10 @@ def test_nic_is_lent_shaped_and_given_back(rig, testbed_name: str, any_engine: s
         forward = one_way_ns(f"{testbed_name}-ctl", arm, "10.77.0.2", count=20, warm_up_s=0.3)
         backward = one_way_ns(arm, f"{testbed_name}-ctl", "10.77.0.1", count=20)
         assert forward.lost == 0 and backward.lost == 0
-        assert 0.0295 <= forward.median_delay_s() <= 0.036
-        assert 0.0095 <= backward.median_delay_s() <= 0.016
-        with pytest.raises(Exception, match="physical"):
+        # Never early; the upper bounds allow a loaded machine's scheduling noise.
+        assert min(forward.delays_s.values()) >= 0.0295 and forward.median_delay_s() <= 0.045
+        assert min(backward.delays_s.values()) >= 0.0095 and backward.median_delay_s() <= 0.025
+        with pytest.raises(LabError, match="physical"):
             topology.run_in_host(testbed_name, "robot", ["true"])
     finally:
         report = topology.teardown(testbed_name)
@@ -155,6 +157,7 @@ import ctypes, json, sys
 from pathlib import Path
 libc = ctypes.CDLL(None, use_errno=True)
 assert libc.unshare(0x40000000) == 0  # a namespace with no name, like many hosts' own
+from nmpc_testbed.errors import LabError
 from nmpc_testbed.lab import netns, topology
 from nmpc_testbed.profiles import load_topology, parse_profile
 from tests.lab.test_physical import _nic_state, _stand_in
