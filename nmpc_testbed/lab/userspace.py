@@ -31,9 +31,10 @@ What the engine does about netem's settings, and where it differs:
   The Ethernet header is out of reach at the IP hook, so its 14 bytes are never the
   ones hit (netem's draw covers them too).
 - ``duplicate``: NFQUEUE gives one verdict per packet, so the second copy is sent by the
-  consumer itself at its own release time, as an Ethernet frame on the output port
-  (AF_PACKET): source MAC from the packet (NFQA_HWADDR), destination from a multicast or
-  broadcast IP address, else the one MAC the bridge learned behind that port (its FDB).
+  consumer itself at its own release time, as an Ethernet frame on the packet's output
+  port (NFQA_IFINDEX_PHYSOUTDEV, AF_PACKET): source MAC from the packet (NFQA_HWADDR),
+  destination from a multicast or broadcast IP address, else the one MAC the bridge
+  learned behind that port (its FDB).
   Where a port has no or several learned MACs (a physical port with a switch behind
   it) a unicast copy cannot be addressed: it is not sent, and counted as
   ``duplicates_unsent``.
@@ -588,15 +589,11 @@ class UserspaceEngine:
 class _Direction:
     name: str
     queue: int
-    port: str  # the bridge port its packets leave by
     channel: Channel
     last_arrival_ns: int = 0
     sent: int = 0
     held: int = 0
     duplicates_unsent: int = 0
-    peer_mac: bytes | None = None  # of the one host behind the port, for duplicates
-    peer_lookup_after: float = 0.0
-    inject: socket.socket | None = None
 
 
 class Consumer:
@@ -637,7 +634,7 @@ class Consumer:
             d = config["directions"][name]
             imp = impairment_from_json(d["impairment"])
             ch = Channel(imp, seed=d["seed"], default_limit=d["limit_packets"])
-            self.directions[d["queue"]] = _Direction(name, d["queue"], d["port"], ch)
+            self.directions[d["queue"]] = _Direction(name, d["queue"], ch)
             self.limits[d["queue"]] = d["limit_packets"]
         self.bit_rng = random.Random(f"corrupt-bits:{self.seed}")
         self.heap: list[tuple[int, int, int, int, bytes | None]] = []
@@ -646,6 +643,10 @@ class Consumer:
         self.batch_off = 0
         self.buf = bytearray(1 << 17)
         self.parser = nq.PacketParser()
+        # For duplicates: per output port, the one MAC behind it (and when to look again
+        # if none), and the AF_PACKET socket that sends the copies.
+        self.peer_macs: dict[int, tuple[bytes | None, float]] = {}
+        self.injectors: dict[int, socket.socket] = {}
         self.enobufs = 0
         self.wakeups = 0
         self.late_releases = 0  # released more than LATE_NS after their time
@@ -869,10 +870,13 @@ class Consumer:
         return bytes(data)
 
     def _hold_copy(self, d: _Direction, delivery, buf, start: int, end: int) -> None:
-        """Queue the second copy of a duplicated packet as a whole Ethernet frame."""
+        """Queue the second copy of a duplicated packet as a whole Ethernet frame, for
+        the port the packet leaves by (held as packet id -ifindex)."""
         p = nq.parse_packet(buf, nq.NetlinkMessage(nq.MSG_TYPE_PACKET, 0, 0, start, end - start))
         data = buf[p.payload_offset:p.payload_offset + p.payload_len] if p.payload_len else b""
-        dst = self._destination_mac(d, data) if len(data) == p.original_len else None
+        port = p.physoutdev
+        dst = (self._destination_mac(port, data)
+               if port and len(data) == p.original_len else None)
         if dst is None or len(p.hwaddr) != 6:
             d.duplicates_unsent += 1
             return
@@ -880,9 +884,10 @@ class Consumer:
         frame = dst + p.hwaddr + struct.pack(">H", p.hw_protocol) + payload
         self.tick += 1
         d.held += 1
-        heapq.heappush(self.heap, (int(delivery.release_s * 1e9), self.tick, d.queue, -1, frame))
+        heapq.heappush(self.heap, (int(delivery.release_s * 1e9), self.tick, d.queue, -port,
+                                   frame))
 
-    def _destination_mac(self, d: _Direction, ip_packet) -> bytes | None:
+    def _destination_mac(self, ifindex: int, ip_packet) -> bytes | None:
         """The frame's destination: from a multicast/broadcast IP address, else the one
         MAC the bridge learned behind the output port (None when it knows none or many)."""
         version = ip_packet[0] >> 4 if ip_packet else 0
@@ -894,22 +899,25 @@ class Consumer:
                 return b"\x01\x00\x5e" + bytes([dst[1] & 0x7F]) + dst[2:4]
         elif version == 6 and len(ip_packet) >= 40 and ip_packet[24] == 0xFF:
             return b"\x33\x33" + bytes(ip_packet[36:40])
+        mac, look_again = self.peer_macs.get(ifindex, (None, 0.0))
         now = time.monotonic()
-        if d.peer_mac is None and now >= d.peer_lookup_after:
-            d.peer_lookup_after = now + 1.0
+        if mac is None and now >= look_again:
             try:
-                macs = nq.learned_macs(socket.if_nametoindex(d.port))
+                macs = nq.learned_macs(ifindex)
             except (OSError, LabError):
                 macs = []
-            d.peer_mac = macs[0] if len(macs) == 1 else None
-        return d.peer_mac
+            mac = macs[0] if len(macs) == 1 else None
+            self.peer_macs[ifindex] = (mac, now + 1.0)
+        return mac
 
-    def _inject(self, d: _Direction, frame: bytes) -> None:
-        if d.inject is None:
-            d.inject = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, 0)
-            d.inject.bind((d.port, 0))
+    def _inject(self, d: _Direction, ifindex: int, frame: bytes) -> None:
+        sock = self.injectors.get(ifindex)
         try:
-            d.inject.send(frame)
+            if sock is None:
+                sock = socket.socket(socket.AF_PACKET, socket.SOCK_RAW, 0)
+                self.injectors[ifindex] = sock
+                sock.bind((socket.if_indextoname(ifindex), 0))
+            sock.send(frame)
         except OSError:
             d.duplicates_unsent += 1
             d.sent -= 1
@@ -938,7 +946,7 @@ class Consumer:
                     self._flush()
                 self.batch_off = pack(batch, self.batch_off, queue, packet_id, accept)
             elif packet_id < 0:
-                self._inject(d, payload)
+                self._inject(d, -packet_id, payload)
             else:
                 self._verdict_bytes(nq.verdict(queue, packet_id, nq.NF_ACCEPT, payload))
         self._flush()
