@@ -539,7 +539,8 @@ class UserspaceEngine:
         if not rules:
             problems.append(f"NFQUEUE rules missing in namespace {ports.switch_netns!r}")
         if status is not None:
-            for key in ("seed", "cpu_pct", "cpu_pct_total", "enobufs", "verdict_errors", "wakeups",
+            for key in ("seed", "cpu_pct", "cpu_pct_total", "enobufs", "verdict_errors",
+                        "parse_errors", "wakeups",
                         "late_releases", "max_late_ms",
                         "uptime_s", "notes"):
                 out[key] = status.get(key)
@@ -547,6 +548,10 @@ class UserspaceEngine:
             out["kernel_queue"] = {d: status["directions"][d]["kernel"] for d in DIRECTIONS}
             out["overruns"] = sum(status["directions"][d]["counters"]["overruns"]
                                   for d in DIRECTIONS) + status["enobufs"]
+            if status["verdict_errors"] or status["parse_errors"]:
+                problems.append(f"{status['verdict_errors']} verdicts refused by the kernel "
+                                f"(last errno {status['last_verdict_errno']}), "
+                                f"{status['parse_errors']} messages unreadable")
             for d in DIRECTIONS:
                 if not status["directions"][d]["kernel"].get("bound"):
                     problems.append(f"{d} queue {QUEUES[d]} is not bound to the consumer")
@@ -648,6 +653,7 @@ class Consumer:
         self.peer_macs: dict[int, tuple[bytes | None, float]] = {}
         self.injectors: dict[int, socket.socket] = {}
         self.enobufs = 0
+        self.parse_errors = 0
         self.wakeups = 0
         self.late_releases = 0  # released more than LATE_NS after their time
         self.max_late_ns = 0  # beyond LATE_NS
@@ -810,11 +816,15 @@ class Consumer:
                     self.enobufs += 1
                     continue
                 raise
-            length, msg_type = header(buf, 0)
-            if msg_type == packet_type and length == n:  # the usual: one packet
-                self._packet(fields(buf, 0, n), buf, mono(), 0, n)
-            else:
-                self._handle(buf, n, mono())
+            try:
+                length, msg_type = header(buf, 0)
+                if msg_type == packet_type and length == n:  # the usual: one packet
+                    self._packet(fields(buf, 0, n), buf, mono(), 0, n)
+                else:
+                    self._handle(buf, n, mono())
+            except (ValueError, struct.error):
+                # The kernel sent something we cannot read: count it, keep serving the rest.
+                self.parse_errors += 1
         self._flush()
 
     def _handle(self, buf, n: int, recv_ns: int) -> None:
@@ -964,7 +974,12 @@ class Consumer:
 
     def _flush(self) -> None:
         if self.batch_off:
-            self.nl.sock.send(memoryview(self.batch)[:self.batch_off])
+            try:
+                self.nl.sock.send(memoryview(self.batch)[:self.batch_off])
+            except OSError as e:
+                # Those packets stay queued in the kernel; health shows the count.
+                self.verdict_errors += 1
+                self.last_verdict_errno = e.errno or 0
             self.batch_off = 0
 
     # -- housekeeping, control -----------------------------------------------------------
@@ -1025,6 +1040,7 @@ class Consumer:
         uptime = now - self.started_mono
         return {"ok": True, "pid": os.getpid(), "seed": self.seed, "directions": directions,
                 "enobufs": self.enobufs, "verdict_errors": self.verdict_errors,
+                "parse_errors": self.parse_errors,
                 "last_verdict_errno": self.last_verdict_errno,
                 "cpu_pct": round(100.0 * window, 2),
                 "cpu_pct_total": (round(100.0 * (cpu - self.cpu_start) / uptime, 2)
