@@ -69,15 +69,17 @@ def columns_to_csv(cols: dict[str, np.ndarray]) -> bytes:
     for name, a in zip(names, arrays, strict=True):
         if len(a) != n:
             raise ValueError(f"column {name!r} has {len(a)} rows, expected {n}")
-    # One vectorised formatting pass per column, then join rows: far faster than savetxt.
-    formatted = []
-    for a in arrays:
-        if a.dtype.kind in "iub":
-            formatted.append(a.astype(np.int64).astype(str))
-        else:
-            formatted.append(np.char.mod("%.9g", a.astype(float)))
-    body = "\n".join(",".join(row) for row in zip(*formatted, strict=True))
-    return (",".join(names) + "\n" + body + ("\n" if n else "")).encode()
+    header = ",".join(names) + "\n"
+    if n == 0:
+        return header.encode()
+    # One printf-style pass over all values (several times faster than formatting
+    # column by column): integers stay integers, floats keep 9 significant digits.
+    ints = [a.dtype.kind in "iub" for a in arrays]
+    row = ",".join("%d" if i else "%.9g" for i in ints) + "\n"
+    table = np.empty((n, len(arrays)), dtype=object)
+    for j, (a, is_int) in enumerate(zip(arrays, ints, strict=True)):
+        table[:, j] = a.astype(np.int64).tolist() if is_int else a.astype(float).tolist()
+    return (header + (row * n) % tuple(table.ravel().tolist())).encode()
 
 
 def read_csv(path: Path) -> dict[str, np.ndarray]:
