@@ -302,7 +302,9 @@ class _StateFile:
 
     def save(self) -> None:
         tmp = self.path.with_name(f".{self.path.name}.{os.getpid()}.tmp")
-        text = json.dumps(self.data, indent=1) + "\n"
+        # No indent: the C encoder (several times faster where CPU is scarce, as in the
+        # UML guest); `python -m json.tool` shows it indented.
+        text = json.dumps(self.data, separators=(",", ":")) + "\n"
         with open(tmp, "w") as f:
             f.write(text)
             f.flush()
@@ -628,14 +630,13 @@ def _build_locked(p: Plan, state_dir: Path) -> TestbedState:
         _make_netns(state, steps, sw)
         sw_ipr = _iproute(sw)
         opened.append(sw_ipr)
-        sw_ipr.link("set", index=_lookup(sw_ipr, "lo"), state="up")
+        sw_ipr.link("set", ifname="lo", state="up")
         br = bridge_name(name)
         _record(state, steps, {"kind": "link", "netns": sw, "ifname": br})
         sw_ipr.link("add", ifname=br, kind="bridge", br_stp_state=0, br_forward_delay=0,
-                    mtu=topology.mtu)
+                    mtu=topology.mtu, state="up")
         steps.tick()
         br_index = _lookup(sw_ipr, br)
-        sw_ipr.link("set", index=br_index, state="up")
         for h in topology.hosts:
             if h.nic:
                 _lend_nic(state, steps, sw_ipr, sw, br_index, h, p)
@@ -692,16 +693,14 @@ def _make_host(state: _StateFile, steps: _Steps, sw_ipr: Any, br_index: int, nam
     _record(state, steps, {"kind": "link", "netns": switch_netns(name), "ifname": port})
     fd = _open_netns_fd(hn)
     try:
-        sw_ipr.link("add", ifname=port, kind="veth", mtu=mtu,
+        # One request: the pair, its bridge-side end enslaved and up.
+        sw_ipr.link("add", ifname=port, kind="veth", mtu=mtu, master=br_index, state="up",
                     peer={"ifname": HOST_IFNAME, "net_ns_fd": fd, "mtu": mtu})
     finally:
         os.close(fd)
     steps.tick()
-    index = _lookup(sw_ipr, port)
-    sw_ipr.link("set", index=index, master=br_index)
-    sw_ipr.link("set", index=index, state="up")
     with _iproute(hn) as ipr:
-        ipr.link("set", index=_lookup(ipr, "lo"), state="up")
+        ipr.link("set", ifname="lo", state="up")
         eth = _lookup(ipr, HOST_IFNAME)
         ipr.addr("add", index=eth, address=str(h.address.ip), prefixlen=h.address.network.prefixlen)
         ipr.link("set", index=eth, state="up")
