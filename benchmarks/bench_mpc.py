@@ -34,15 +34,19 @@ HORIZON = 30
 PASSES = 3
 
 
-def benchmark_states() -> list[tuple[float, np.ndarray, np.ndarray]]:
+def benchmark_states() -> tuple[list[tuple[float, np.ndarray, np.ndarray]], dict[str, slice]]:
+    """The states in order, and which slice of them each closed loop is."""
     mpc = Mpc.build(JointModel(), DT_S, horizon=HORIZON)
-    states = []
-    for motion, duration in motions().values():
+    states: list = []
+    loops: dict[str, slice] = {}
+    for name, (motion, duration) in motions().items():
         for delay_s in (0.0, 0.1):
             run = closed_loop(mpc, motion, duration, forward_delay_s=delay_s,
                               backward_delay_s=delay_s, keep_states=True)
+            label = f"{name}, {'no delay' if delay_s == 0 else '100+100 ms'}"
+            loops[label] = slice(len(states), len(states) + len(run.states))
             states.extend(run.states)
-    return states
+    return states, loops
 
 
 def time_steps(mpc: Mpc, states: list) -> tuple[np.ndarray, np.ndarray, list]:
@@ -159,7 +163,7 @@ def _stats(times_s: np.ndarray) -> tuple[float, float, float]:
 
 def main() -> list[Goal]:
     load = os.getloadavg()
-    states = benchmark_states()
+    states, loops = benchmark_states()
     print(f"load average at start: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} (2 cores)")
     print(f"{len(states)} controller steps from 4 closed loops (sine, six-joint multistep; "
           f"no delay and 100+100 ms), {PASSES} passes, dt = {DT_S * 1e3:g} ms, N = {HORIZON}")
@@ -170,6 +174,7 @@ def main() -> list[Goal]:
     t_floor = time_floor(daqp, states)
     exact, uncertified = exact_u0(states, [r_daqp, r_osqp])
     ok = ~np.isnan(exact)
+    per_pass = len(states)
     err_daqp = float(np.max(np.abs(np.array([s.u0 for s in r_daqp])[ok] - exact[ok])))
     err_osqp = float(np.max(np.abs(np.array([s.u0 for s in r_osqp])[ok] - exact[ok])))
 
@@ -185,7 +190,6 @@ def main() -> list[Goal]:
           f"({ok.sum()} joint-steps certified, {uncertified} not)")
     # Where DAQP's time goes: steps by how their constrained joints were solved.
     groups: dict[str, list[float]] = {}
-    per_pass = len(states)
     last = t_daqp[-per_pass:]
     for st, t in zip(r_daqp, last, strict=True):
         if st.detail == "unconstrained optimum":
@@ -197,6 +201,11 @@ def main() -> list[Goal]:
         else:
             key = st.status
         groups.setdefault(key, []).append(t * 1e6)
+    print("DAQP wall time per closed loop (all passes):")
+    for label, part in loops.items():
+        t = np.concatenate([t_daqp[p * per_pass:(p + 1) * per_pass][part] for p in range(PASSES)])
+        med, p99, mx = _stats(t)
+        print(f"  {label:<24} median {med:7.1f} us  p99 {p99:7.1f} us  max {mx:7.1f} us")
     print("DAQP step time by case (last pass):")
     for key in sorted(groups):
         v = groups[key]

@@ -310,7 +310,8 @@ class _DaqpBackend:
                 active[lam < 0] = _ACTIVE_LOWER
                 u[j] = x
         # Tolerances and round-off may leave |u| a hair above the bound.
-        u = np.minimum(np.maximum(u, -u_max), u_max)
+        np.maximum(u, -u_max, out=u)
+        np.minimum(u, u_max, out=u)
         return u, new_warm, (f"constrained joints={len(joints)} certified={certified} "
                              f"daqp={len(pending)} iterations={iterations}")
 
