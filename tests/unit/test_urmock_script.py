@@ -276,3 +276,22 @@ def test_payload_and_tcp_settings_outlive_the_program():
     assert ctrl.getter("payload")() == (1.5,)
     assert ctrl.getter("payload_cog")() == (0.0, 0.0, 0.1)
     assert ctrl.tool.tcp_offset[2] == 0.12
+
+
+def test_every_known_output_variable_packs_into_its_recipe():
+    from nmpc_testbed.robot.urmock.variables import INPUT_TYPES, OUTPUT_TYPES
+    from nmpc_testbed.robot.urmock.wire import OutputRecipe, resolve_outputs
+
+    names = sorted(OUTPUT_TYPES) + sorted(INPUT_TYPES) + [
+        "input_int_register_3", "input_double_register_30", "input_bit_register_100",
+        "output_int_register_47", "output_double_register_0", "output_bit_register_64"]
+    ctrl, client = started()
+    client.send(9, (0.1,) * 6 + (1.0, DT))
+    ctrl.tick()
+    recipe = OutputRecipe.build(1, resolve_outputs(names), 1)
+    decoded = recipe.decode(recipe.layout.pack(*ctrl.packer(recipe.names)()))
+    assert decoded["timestamp"] == pytest.approx(2 * DT)
+    assert decoded["actual_qd"] == pytest.approx((0.002,) * 6)
+    assert decoded["runtime_state"] == RuntimeState.PLAYING
+    assert decoded["joint_mode"] == (253,) * 6
+    assert decoded["input_int_register_3"] == 0

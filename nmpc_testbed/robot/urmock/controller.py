@@ -205,6 +205,9 @@ class UrController:
     # --- outputs
     def getter(self, name: str) -> Callable[[], Sequence[Any]]:
         """A function returning the current value(s) of output variable ``name``."""
+        constant = self.constant(name)
+        if constant is not None:
+            return lambda: constant
         regs = self.registers
         reg = register_of(name)
         if reg is not None:
@@ -214,9 +217,6 @@ class UrController:
                      ("output", "double"): regs.output_double,
                      ("output", "bit"): regs.output_bit}[(side, kind)]
             return lambda: (table[i],)
-        fixed = _FIXED.get(name)
-        if fixed is not None:
-            return lambda: fixed
         dynamic: dict[str, Callable[[], Sequence[Any]]] = {
             "timestamp": lambda: (self.tick_count * self.dt_s,),
             "actual_q": lambda: self._q,
@@ -237,26 +237,56 @@ class UrController:
         }
         if name in dynamic:
             return dynamic[name]
+        raise KeyError(name)
+
+    @staticmethod
+    def constant(name: str) -> tuple[Any, ...] | None:
+        """The value of ``name`` if it never changes on the mock (None if it does)."""
+        fixed = _FIXED.get(name)
+        if fixed is not None:
+            return fixed
+        if register_of(name) is not None or name in _DYNAMIC:
+            return None
         rtde_type = output_type(name)
         if rtde_type is None:
             raise KeyError(name)
-        zero = (0.0 if rtde_type.endswith("D") or rtde_type == "DOUBLE" else 0,) * WIDTHS[rtde_type]
         if rtde_type == "BOOL":
-            zero = (False,)
-        return lambda: zero
+            return (False,)
+        zero = 0.0 if rtde_type == "DOUBLE" or rtde_type.endswith("D") else 0
+        return (zero,) * WIDTHS[rtde_type]
 
     def packer(self, names: Sequence[str]) -> Callable[[], list[Any]]:
-        """A function returning the flat values of a recipe, in order."""
-        getters = [self.getter(n) for n in names]
+        """A function returning the flat values of a recipe, in order. Runs of values that
+        never change are merged into one tuple once, here (most of ur-rtde's 58)."""
+        parts: list[Callable[[], Sequence[Any]]] = []
+        run: list[Any] = []
+        for name in names:
+            constant = self.constant(name)
+            if constant is not None:
+                run.extend(constant)
+                continue
+            if run:
+                parts.append(lambda merged=tuple(run): merged)
+                run = []
+            parts.append(self.getter(name))
+        if run:
+            parts.append(lambda merged=tuple(run): merged)
 
         def values() -> list[Any]:
             flat: list[Any] = []
-            for g in getters:
-                flat.extend(g())
+            for part in parts:
+                flat.extend(part())
             return flat
 
         return values
 
+
+_DYNAMIC = frozenset({
+    "timestamp", "actual_q", "actual_qd", "target_q", "target_qd", "target_qdd",
+    "runtime_state", "robot_status_bits", "output_bit_registers0_to_31",
+    "output_bit_registers32_to_63", "input_bit_registers0_to_31", "input_bit_registers32_to_63",
+    "payload", "payload_cog", "payload_inertia",
+})
 
 _FIXED: dict[str, tuple[Any, ...]] = {
     "robot_mode": (ROBOT_MODE_RUNNING,),

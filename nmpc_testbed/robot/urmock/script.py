@@ -113,11 +113,11 @@ HISTORY_TICKS = 1000  # get_actual_joint_positions_history keeps 2 s at 500 Hz
 DEFAULT_TCP = (0.0,) * 6
 
 
+_COMMAND_NAMES = {c.value: c.name.lower() for c in CommandId}
+
+
 def command_name(cmd: int) -> str:
-    try:
-        return CommandId(cmd).name.lower()
-    except ValueError:
-        return f"cmd_{cmd}"
+    return _COMMAND_NAMES.get(cmd) or f"cmd_{cmd}"
 
 
 _OFFSET_INT = re.compile(r"#\s*int register offset\s*\n\s*(\d+)")
