@@ -188,6 +188,8 @@ def main() -> list[Goal]:
         return [Goal("measure benchmark ran (needs root)", 0.0, ">=", 1.0)]
     if COUNT < FULL_COUNT:
         print(f"NMPC_BENCH_MEASURE_COUNT={COUNT}: shorter than the issue's {FULL_COUNT} probes")
+    # The machine is shared: tails depend on what else runs, so say how busy it was.
+    print(f"load average at start: {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs")
     goals: list[Goal] = []
 
     base = tool_baseline([1000.0, 10000.0], min(COUNT, 10_000))
@@ -217,6 +219,7 @@ def main() -> list[Goal]:
         _print_table("netem engine in the UML guest (100 ms / 200 ms / 5 %)", netem)
         goals += _direction_goals("netem (UML) 100 pps", netem[0], 1.5)
         goals += _loss_goals("netem (UML) 100 pps", netem[0])
+    print(f"load average at end: {os.getloadavg()[0]:.2f}")
     return goals
 
 
