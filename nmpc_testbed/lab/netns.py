@@ -164,17 +164,6 @@ def remove_netns(name: str) -> bool:
     return True
 
 
-def netns_inode(name: str) -> int | None:
-    """The namespace's identity (inode of its nsfs file), or None if not mounted."""
-    try:
-        st = os.stat(netns_path(name))
-    except FileNotFoundError:
-        return None
-    # An unmounted placeholder is a plain file on the tmpfs, not an nsfs inode.
-    own = os.stat(NETNS_DIR)
-    return st.st_ino if st.st_dev != own.st_dev else None
-
-
 def current_netns_name() -> str | None:
     """The name under /run/netns of the namespace this thread is in, or None."""
     me = os.stat("/proc/thread-self/ns/net")
