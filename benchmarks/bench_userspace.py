@@ -269,6 +269,12 @@ def machine_late_fraction(seconds: float = 1.0) -> float:
     return float(done.stdout)
 
 
+def cpu_steal_ticks() -> tuple[int, int]:
+    """(steal, total) ticks of all CPUs from /proc/stat: time the hypervisor took away."""
+    fields = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:9]]
+    return fields[7], sum(fields)
+
+
 def consumer_pid(tb) -> int:
     from nmpc_testbed.lab.userspace import PID_FILE
 
@@ -289,6 +295,7 @@ def main() -> list:
     goals = []
     print("profile: forward 100 ms + 5 % loss, backward 200 ms + 5 % loss; probes both "
           "ways at once, 64-byte UDP payloads; one clock (exact one-way delays)")
+    steal0 = cpu_steal_ticks()
     print(f"machine: load average {os.getloadavg()[0]:.2f}; a bare SCHED_FIFO sleeper wakes "
           f">0.5 ms late {100 * machine_late_fraction(2.0):.2f} % of the time")
     with testbed(load_topology("two-host"), profile, name=f"bu{os.getpid() % 10000}",
@@ -325,6 +332,10 @@ def main() -> list:
                                   f"(n={r.sent}), in sigmas", abs(r.loss - 0.05) / sigma,
                                   "<=", 3.0))
         print("counters:", json.dumps(engine.counters(tb.ports)))
+    steal1 = cpu_steal_ticks()
+    print(f"machine: the hypervisor took {100 * (steal1[0] - steal0[0]) / max(1, steal1[1] - steal0[1]):.1f} % "
+          f"of CPU time during the benchmark (steal); a bare SCHED_FIFO sleeper is late "
+          f"{100 * machine_late_fraction(2.0):.2f} % of the time now")
     return goals
 
 
