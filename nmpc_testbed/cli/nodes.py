@@ -14,6 +14,8 @@ _COMPENSATION = typer.Option(None, "--compensation",
                              help="paper, sequence or none (default: paper for MPC, none for PID).")
 _DT = typer.Option(50.0, "--dt-ms", help="Controller period and MPC step [ms] (the state rate).")
 _KEY = typer.Option(None, "--key", help="Shared key file (make one with `nmpc-testbed keygen`).")
+_RT = typer.Option(0, "--rt-priority", min=0, max=99,
+                   help="SCHED_FIFO priority for the node's loop (root; 0 = normal scheduling).")
 _INSECURE = typer.Option(False, "--insecure",
                          help="No packet authentication (both nodes must say so). Only on a closed network.")
 
@@ -76,6 +78,7 @@ def serve(
     duration: float = typer.Option(None, "--duration", help="Seconds of motion, then stop (default: until Ctrl-C)."),
     max_age_ms: float = typer.Option(2000.0, "--max-age-ms", help="Older packets are rejected as stale."),
     log: Path = typer.Option(None, "--log", help="Folder for controller.csv and controller.json."),
+    rt_priority: int = _RT,
     as_json: bool = typer.Option(False, "--json", help="Print the final report as JSON."),
 ) -> int:
     """Run the controller node (the server) on this host: state in, control out."""
@@ -84,7 +87,8 @@ def serve(
     cfg = NodeConfig(settings=_settings(controller, compensation, horizon, dt_ms, solver, 100.0),
                      key=_key(key, insecure), bind=_hostport(bind, CONTROL_PORT, "--bind"),
                      t0_ns=t0_ns or time.time_ns() + round(start_in * 1e9), motion=motion,
-                     duration_s=duration, log_dir=log, max_age_s=max_age_ms / 1e3)
+                     duration_s=duration, log_dir=log, max_age_s=max_age_ms / 1e3,
+                     rt_priority=rt_priority or None)
     report = run_controller(cfg)
     _print_report(report, as_json)
     return 0
@@ -102,6 +106,7 @@ def client(
     duration: float = typer.Option(None, "--duration", help="Seconds after t0 to stop (default: until Ctrl-C)."),
     max_age_ms: float = typer.Option(2000.0, "--max-age-ms"),
     log: Path = typer.Option(None, "--log", help="Folder for plant.csv and plant.json."),
+    rt_priority: int = _RT,
     as_json: bool = typer.Option(False, "--json"),
 ) -> int:
     """Run the plant node (the client) next to the robot: sample, send state, apply control."""
@@ -110,7 +115,7 @@ def client(
     settings = _settings("mpc", compensation, 30, dt_ms, "daqp", watchdog_ms)
     cfg = NodeConfig(settings=settings, key=_key(key, insecure), bind=_hostport(bind, PLANT_PORT, "--bind"),
                      t0_ns=t0_ns or time.time_ns(), duration_s=duration, log_dir=log,
-                     max_age_s=max_age_ms / 1e3)
+                     max_age_s=max_age_ms / 1e3, rt_priority=rt_priority or None)
     report = run_plant_node(cfg, _hostport(server, CONTROL_PORT, "--server"), robot)
     _print_report(report, as_json)
     return 0

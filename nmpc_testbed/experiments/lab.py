@@ -42,6 +42,8 @@ from nmpc_testbed.profiles import impairment_to_table
 # and script upload, then a closed loop holding still for a while before it moves.
 STARTUP_S = 4.0
 STOP_TIMEOUT_S = 10.0
+# The nodes run SCHED_FIFO like the mock and the userspace engine (nmpc_testbed.realtime).
+RT_PRIORITY = 10
 
 
 @dataclass
@@ -170,7 +172,8 @@ def run_case_lab(case: Case, out: Path, options: LabOptions | None = None, *,
             robot_spec = f"ur:{plant.ip}"
         t0_ns = time.time_ns() + round(STARTUP_S * 1e9)
         common = ["--key", str(key), "--t0-ns", str(t0_ns), "--duration", str(case.duration_s),
-                  "--dt-ms", str(s.dt_s * 1e3), "--compensation", s.compensation, "--json"]
+                  "--dt-ms", str(s.dt_s * 1e3), "--compensation", s.compensation, "--json",
+                  "--rt-priority", str(RT_PRIORITY)]
         procs.start("controller", opt.testbed, ctl.name, _python() + [
             "serve", "--bind", f"{ctl.ip}:{CONTROL_PORT}", "--controller", s.controller,
             "--horizon", str(s.horizon), "--solver", s.solver, "--motion", case.motion,

@@ -15,56 +15,52 @@ import select
 import socket
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
 from nmpc_testbed.errors import RobotError
+from nmpc_testbed.nodes.log import Log
 from nmpc_testbed.nodes.plant import Command, PlantCore
 from nmpc_testbed.nodes.server import RECV_BYTES
 from nmpc_testbed.robot.base import JointState, Robot, speed_command_for_acceleration
 
+TICK_COLUMNS = [
+    ("t_ns", 1, True), ("mono_ns", 1, True), ("robot_time_s", 1, False), ("q_rad", 6, False),
+    ("qd_rad_s", 6, False), ("u_rad_s2", 6, False), ("stopped", 1, True), ("based_on_ns", 1, True),
+    ("index", 1, True),
+]
+APPLIED_COLUMNS = [("t_ns", 1, True), ("based_on_ns", 1, True), ("send_time_ns", 1, True)]
+_REST = np.zeros(6)
+_NAN6 = [float("nan")] * 6
+MAX_ERRORS_KEPT = 100
 
-@dataclass
+
 class PlantLog:
-    """Per tick and per application of a new control; columns at the end."""
+    """Every tick and every application of a new control; streamed when given a folder."""
 
-    ticks: dict[str, list] = field(default_factory=lambda: {k: [] for k in TICK_COLUMNS})
-    applied: dict[str, list] = field(default_factory=lambda: {k: [] for k in APPLIED_COLUMNS})
-    robot_errors: list[str] = field(default_factory=list)
+    def __init__(self, folder: Path | None = None) -> None:
+        self.ticks = Log(TICK_COLUMNS, folder / "plant.csv" if folder else None)
+        self.applied = Log(APPLIED_COLUMNS, folder / "plant-applied.csv" if folder else None)
+        self.robot_errors: list[str] = []
+        self.robot_error_count = 0
 
     def tick(self, t_ns: int, mono_ns: int, state: JointState | None, cmd: Command) -> None:
-        r = self.ticks
-        r["t_ns"].append(t_ns)
-        r["mono_ns"].append(mono_ns)
-        r["robot_time_s"].append(state.robot_time_s if state else np.nan)
-        r["q_rad"].append(state.q_rad if state else np.full(6, np.nan))
-        r["qd_rad_s"].append(state.qd_rad_s if state else np.full(6, np.nan))
-        r["u_rad_s2"].append(cmd.u_rad_s2)
-        r["stopped"].append(int(cmd.stop))
-        r["based_on_ns"].append(cmd.based_on_ns)
-        r["index"].append(cmd.index)
+        if state is None:
+            self.ticks.append(t_ns, mono_ns, float("nan"), _NAN6, _NAN6, cmd.u_rad_s2,
+                              int(cmd.stop), cmd.based_on_ns, cmd.index)
+        else:
+            self.ticks.append(t_ns, mono_ns, state.robot_time_s, state.q_rad, state.qd_rad_s,
+                              cmd.u_rad_s2, int(cmd.stop), cmd.based_on_ns, cmd.index)
 
-    def columns(self, which: str = "ticks") -> dict[str, np.ndarray]:
-        rows = self.ticks if which == "ticks" else self.applied
-        out: dict[str, np.ndarray] = {}
-        for k, v in rows.items():
-            a = np.asarray(v)
-            if a.ndim == 2:
-                for j in range(a.shape[1]):
-                    out[f"{k}_{j}"] = a[:, j]
-            elif a.size == 0 and k in ("q_rad", "qd_rad_s", "u_rad_s2"):
-                for j in range(6):
-                    out[f"{k}_{j}"] = np.empty(0)
-            else:
-                out[k] = a.astype(np.int64) if a.dtype == object else a
-        return out
+    def error(self, text: str) -> None:
+        self.robot_error_count += 1
+        if len(self.robot_errors) < MAX_ERRORS_KEPT:
+            self.robot_errors.append(text)
 
-
-TICK_COLUMNS = ("t_ns", "mono_ns", "robot_time_s", "q_rad", "qd_rad_s", "u_rad_s2", "stopped",
-                "based_on_ns", "index")
-APPLIED_COLUMNS = ("t_ns", "based_on_ns", "send_time_ns")
-_REST = np.zeros(6)
+    def close(self) -> None:
+        self.ticks.close()
+        self.applied.close()
 
 
 def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[str, int], *,
@@ -98,7 +94,7 @@ def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[
         except RobotError as e:
             core.fault = True
             if log is not None:
-                log.robot_errors.append(f"{now_ns}: {e}")
+                log.error(f"{now_ns}: {e}")
 
     try:
         while not should_stop():
@@ -120,9 +116,7 @@ def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[
                             state = robot.read_state()
                         apply(cmd, now)
                         if log is not None and not cmd.stop:
-                            log.applied["t_ns"].append(clock_ns())
-                            log.applied["based_on_ns"].append(cmd.based_on_ns)
-                            log.applied["send_time_ns"].append(core.echo_send_ns)
+                            log.applied.append(clock_ns(), cmd.based_on_ns, core.echo_send_ns)
                 continue
             # The tick.
             now = clock_ns()
@@ -136,7 +130,7 @@ def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[
             except RobotError as e:
                 core.fault = True
                 if log is not None:
-                    log.robot_errors.append(f"{now}: {e}")
+                    log.error(f"{now}: {e}")
             cmd = core.command(now)
             apply(cmd, now)
             if k % every == 0 and state is not None:

@@ -21,7 +21,7 @@ from __future__ import annotations
 import time
 from collections import deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 
@@ -30,6 +30,7 @@ from nmpc_testbed.control.base import Controller
 from nmpc_testbed.control.compensation import InputHistory, predict_state
 from nmpc_testbed.experiments.references import Reference, horizon_reference
 from nmpc_testbed.nodes.buffer import LatestBuffer, NewestBuffer, Offer
+from nmpc_testbed.nodes.log import Log
 from nmpc_testbed.nodes.settings import LoopSettings
 
 
@@ -53,54 +54,20 @@ class DelaySamples:
         return max(0.0, float(np.median(self.samples)) / 1e9)
 
 
-@dataclass
-class ControllerLog:
-    """One row per controller step; lists, turned into columns at the end."""
-
-    rows: dict[str, list] = field(default_factory=lambda: {k: [] for k in CONTROLLER_COLUMNS})
-
-    def append(self, **values) -> None:
-        for k in CONTROLLER_COLUMNS:
-            self.rows[k].append(values[k])
-
-    def columns(self) -> dict[str, np.ndarray]:
-        cols: dict[str, np.ndarray] = {}
-        for k, v in self.rows.items():
-            a = np.asarray(v)
-            if a.ndim == 2:
-                for j in range(a.shape[1]):
-                    cols[f"{k}_{j}"] = a[:, j] if len(v) else np.empty(0)
-            else:
-                cols[k] = a
-        if not self.rows["t_recv_ns"]:
-            cols = {k: np.empty(0) for k in _flat_names()}
-        return cols
-
-    def __len__(self) -> int:
-        return len(self.rows["t_recv_ns"])
-
-
-CONTROLLER_COLUMNS = (
-    "t_recv_ns", "t_send_ns", "sample_time_ns", "state_age_s", "forward_delay_est_s",
-    "solve_time_us", "status_code", "q_rad", "qd_rad_s", "q_pred_rad", "qd_pred_rad_s", "u0_rad_s2",
-)
+CONTROLLER_COLUMNS = [
+    ("t_recv_ns", 1, True), ("t_send_ns", 1, True), ("sample_time_ns", 1, True),
+    ("state_age_s", 1, False), ("forward_delay_est_s", 1, False), ("solve_time_us", 1, False),
+    ("status_code", 1, True), ("q_rad", 6, False), ("qd_rad_s", 6, False),
+    ("q_pred_rad", 6, False), ("qd_pred_rad_s", 6, False), ("u0_rad_s2", 6, False),
+]
 STATUS_CODES = {"optimal": 0, "fallback-shifted": 1, "fallback-gain": 2, "invalid-input": 3}
-
-
-def _flat_names() -> list[str]:
-    out = []
-    for k in CONTROLLER_COLUMNS:
-        if k in ("q_rad", "qd_rad_s", "q_pred_rad", "qd_pred_rad_s", "u0_rad_s2"):
-            out += [f"{k}_{j}" for j in range(6)]
-        else:
-            out.append(k)
-    return out
 
 
 class ControllerCore:
     def __init__(self, settings: LoopSettings, controller: Controller, reference: Reference,
                  encoder: wire.Encoder, decoder: wire.Decoder, *, t0_ns: int,
-                 clock_ns: Callable[[], int] = time.time_ns, log: bool = True) -> None:
+                 clock_ns: Callable[[], int] = time.time_ns, log: bool = True,
+                 log_path: Path | None = None) -> None:
         self.settings = settings
         self.controller = controller
         self.reference = reference
@@ -116,7 +83,7 @@ class ControllerCore:
         self.rtt_ns: deque[int] = deque(maxlen=32)
         self.status_counts: dict[str, int] = {}
         self.peer: object | None = None
-        self.log = ControllerLog() if log else None
+        self.log = Log(CONTROLLER_COLUMNS, log_path) if log else None
         self._dt_ns = round(settings.dt_s * 1e9)
 
     def _t(self, ns: int) -> float:
@@ -169,12 +136,9 @@ class ControllerCore:
         self.history.prune(t_sample - s.horizon * s.dt_s - 1.0)
         if self.log is not None:
             self.log.append(
-                t_recv_ns=now_ns, t_send_ns=send_ns, sample_time_ns=pkt.sample_time_ns,
-                state_age_s=(now_ns - pkt.sample_time_ns) / 1e9, forward_delay_est_s=forward_est,
-                solve_time_us=step.solve_time_s * 1e6, status_code=STATUS_CODES.get(step.status, 9),
-                q_rad=x_s[:, 0], qd_rad_s=x_s[:, 1], q_pred_rad=x_hat[:, 0], qd_pred_rad_s=x_hat[:, 1],
-                u0_rad_s2=step.u0,
-            )
+                now_ns, send_ns, pkt.sample_time_ns, (now_ns - pkt.sample_time_ns) / 1e9,
+                forward_est, step.solve_time_s * 1e6, STATUS_CODES.get(step.status, 9),
+                x_s[:, 0], x_s[:, 1], x_hat[:, 0], x_hat[:, 1], step.u0)
         return out
 
     def clock_report(self) -> dict:

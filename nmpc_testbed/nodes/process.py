@@ -18,7 +18,7 @@ from typing import Any
 
 from nmpc_testbed import wire
 from nmpc_testbed.experiments.references import motion
-from nmpc_testbed.experiments.runfolder import atomic_write_bytes, atomic_write_json, columns_to_csv
+from nmpc_testbed.experiments.runfolder import atomic_write_json
 from nmpc_testbed.nodes.settings import LoopSettings, make_controller
 
 CONTROL_PORT = 47000
@@ -37,6 +37,7 @@ class NodeConfig:
     duration_s: float | None = None  # of the motion; None: until signalled
     log_dir: Path | None = None
     max_age_s: float = 2.0
+    rt_priority: int | None = None  # SCHED_FIFO for the loop (as root); None: normal
 
     def until_ns(self) -> int | None:
         if self.duration_s is None:
@@ -65,19 +66,18 @@ class _Stop:
         return self.requested
 
 
-def _write_table(path: Path, cols: dict) -> None:
-    atomic_write_bytes(path, columns_to_csv(cols))
-
-
 def run_controller(cfg: NodeConfig) -> dict[str, Any]:
     from nmpc_testbed.nodes.controller import ControllerCore
     from nmpc_testbed.nodes.server import bind_udp, serve
+    from nmpc_testbed.realtime import tune_process
 
     stop = _Stop()
     controller = make_controller(cfg.settings)
+    log_path = cfg.log_dir / "controller.csv" if cfg.log_dir else None
     core = ControllerCore(cfg.settings, controller, motion(cfg.motion), wire.Encoder(cfg.key),
-                          cfg.decoder(), t0_ns=cfg.t0_ns)
+                          cfg.decoder(), t0_ns=cfg.t0_ns, log_path=log_path)
     sock = bind_udp(*cfg.bind)
+    notes = tune_process(cfg.rt_priority) if cfg.rt_priority else []
     started = time.time_ns()
     stats: dict[str, Any] = {}
     try:
@@ -90,12 +90,11 @@ def run_controller(cfg: NodeConfig) -> dict[str, Any]:
             "steps": len(core.log) if core.log else 0, "sent": stats.get("sent"),
             "send_errors": stats.get("send_errors"), "rejected": core.decoder.counts,
             "buffer": dict(core.buffer.counts), "controller_status": core.status_counts,
-            "clock": core.clock_report(),
+            "clock": core.clock_report(), "process": notes,
         }
+        if core.log is not None and log_path is not None:
+            core.log.close()
         if cfg.log_dir is not None:
-            cfg.log_dir.mkdir(parents=True, exist_ok=True)
-            if core.log is not None:
-                _write_table(cfg.log_dir / "controller.csv", core.log.columns())
             atomic_write_json(cfg.log_dir / "controller.json", report)
     return report
 
@@ -104,13 +103,15 @@ def run_plant_node(cfg: NodeConfig, server: tuple[str, int], robot_spec: str) ->
     from nmpc_testbed.nodes.client import PlantLog, run_plant
     from nmpc_testbed.nodes.plant import PlantCore
     from nmpc_testbed.nodes.server import bind_udp
+    from nmpc_testbed.realtime import tune_process
     from nmpc_testbed.robot.connect import open_robot
 
     stop = _Stop()
     core = PlantCore(cfg.settings, wire.Encoder(cfg.key), cfg.decoder())
-    log = PlantLog()
+    log = PlantLog(cfg.log_dir)
     robot = open_robot(robot_spec, watchdog_s=cfg.settings.watchdog_s)
     sock = bind_udp(*cfg.bind)
+    notes = tune_process(cfg.rt_priority) if cfg.rt_priority else []
     started = time.time_ns()
     stats: dict[str, Any] = {}
     try:
@@ -121,17 +122,15 @@ def run_plant_node(cfg: NodeConfig, server: tuple[str, int], robot_spec: str) ->
         try:
             robot.close()
         except Exception as e:  # closing must not hide the logs
-            log.robot_errors.append(f"close: {e}")
+            log.error(f"close: {e}")
         report = {
             "node": "plant", "bind": list(cfg.bind), "server": list(server), "robot": robot_spec,
             "started_ns": started, "ended_ns": time.time_ns(), "signal": stop.signal,
             "settings": cfg.settings.as_dict(), **stats, "rejected": core.decoder.counts,
-            "buffer": dict(core.buffer.counts), "robot_errors": log.robot_errors[-50:],
-            "robot_error_count": len(log.robot_errors),
+            "buffer": dict(core.buffer.counts), "robot_errors": log.robot_errors,
+            "robot_error_count": log.robot_error_count, "process": notes,
         }
+        log.close()
         if cfg.log_dir is not None:
-            cfg.log_dir.mkdir(parents=True, exist_ok=True)
-            _write_table(cfg.log_dir / "plant.csv", log.columns("ticks"))
-            _write_table(cfg.log_dir / "plant-applied.csv", log.columns("applied"))
             atomic_write_json(cfg.log_dir / "plant.json", report)
     return report

@@ -1,0 +1,42 @@
+"""Make a loop process punctual on a busy host: SCHED_FIFO, tight timer slack, no GC pauses.
+
+The loops of this tool (the mock robot's 500 Hz tick, the plant node, the controller
+node, the userspace engine's consumer) all sleep most of the time and must wake on
+time; on a loaded 2-core machine ordinary scheduling makes them late by milliseconds.
+As root they run SCHED_FIFO (their CPU use stays bounded: they sleep, and the kernel's
+RT throttling caps what they could take), with a 1 ns timer slack, and with the
+collector frozen and off (the loops make no reference cycles worth collecting; what
+they allocate is freed by reference counting). Without the privilege they run as they
+are, and the notes say so.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import gc
+import os
+
+_PR_SET_TIMERSLACK = 29
+DEFAULT_PRIORITY = 10
+
+
+def tune_process(priority: int | None = DEFAULT_PRIORITY) -> list[str]:
+    """Apply what the host allows; return notes of what was done or refused."""
+    notes: list[str] = []
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0) == 0:
+            notes.append("timer slack 1 ns")
+    except (OSError, AttributeError):
+        pass
+    if priority:
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+            notes.append(f"SCHED_FIFO priority {priority}")
+        except (OSError, AttributeError) as e:
+            notes.append(f"SCHED_FIFO {priority} refused ({getattr(e, 'strerror', e)}); normal priority")
+    gc.collect()
+    gc.freeze()
+    gc.disable()
+    notes.append("gc frozen and off")
+    return notes
