@@ -55,31 +55,99 @@ class LabOptions:
     keep_testbed: bool = False  # leave a testbed this run brought up
 
 
-class _Procs:
-    """The processes a run started, stopped in a fixed order, each by its PID."""
+class LabLoop:
+    """The three processes of a lab run on a testbed: mock robot, plant node, controller.
 
-    def __init__(self) -> None:
+    Each starts in its host's namespace, in a session of its own (a Ctrl-C reaches the
+    runner only, which then stops them in order), writing its logs into ``logs`` (a
+    process started again gets ``logs/<name>-<n>`` so nothing is overwritten). They are
+    stopped by PID, the plant first: it stops the robot before anything else goes.
+    Tests use ``kill`` and ``start_*`` to fault a running loop.
+    """
+
+    def __init__(self, testbed: str, case: Case, logs: Path, key: Path, *, robot: str = "mock",
+                 t0_ns: int | None = None, duration_s: float | None = None) -> None:
+        from nmpc_testbed.lab.topology import load_state
+
+        self.testbed, self.case, self.logs, self.key = testbed, case, logs, key
+        self.state = load_state(testbed)
+        self.robot = robot
+        self.t0_ns = t0_ns if t0_ns is not None else time.time_ns() + round(STARTUP_S * 1e9)
+        self.duration_s = case.duration_s if duration_s is None else duration_s
         self.items: list[tuple[str, subprocess.Popen]] = []
+        self.starts: dict[str, int] = {}
 
-    def start(self, name: str, testbed: str, host: str, argv: list[str], log: Path) -> None:
-        """Start ``argv`` in a host's namespace, output to ``log``, in a session of its
-        own (a Ctrl-C reaches this process only, which then stops them in order)."""
+    def log_dir(self, name: str, start: int | None = None) -> Path:
+        """Where the ``start``-th process of that name logs (default: the latest)."""
+        n = self.starts.get(name, 0) if start is None else start
+        return self.logs if n <= 1 else self.logs / f"{name}-{n}"
+
+    def _next_dir(self, name: str) -> Path:
+        return self.log_dir(name, self.starts.get(name, 0) + 1)
+
+    def _start(self, name: str, host: str, argv: list[str]) -> subprocess.Popen:
         from nmpc_testbed.lab.topology import run_in_host
 
-        with open(log, "wb") as f:  # the child keeps its own copy of the descriptor
-            p = run_in_host(testbed, host, argv, stdout=f, stderr=subprocess.STDOUT,
-                            start_new_session=True)
+        folder = self._next_dir(name)
+        folder.mkdir(parents=True, exist_ok=True)
+        self.starts[name] = self.starts.get(name, 0) + 1
+        with open(folder / f"{name}.out", "wb") as f:  # the child keeps its own descriptor
+            p = run_in_host(self.testbed, host, [sys.executable, "-m", "nmpc_testbed", *argv],
+                            stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
         self.items.append((name, p))
+        return p
 
     def get(self, name: str) -> subprocess.Popen | None:
-        return next((p for n, p in self.items if n == name), None)
+        """The latest process of that name."""
+        return next((p for n, p in reversed(self.items) if n == name), None)
 
-    def stop(self, order: tuple[str, ...], timeout_s: float = STOP_TIMEOUT_S) -> dict[str, int | None]:
+    def _common(self) -> list[str]:
+        s = self.case.settings
+        return ["--key", str(self.key), "--t0-ns", str(self.t0_ns), "--duration", str(self.duration_s),
+                "--dt-ms", str(s.dt_s * 1e3), "--compensation", s.compensation, "--json",
+                "--rt-priority", str(RT_PRIORITY)]
+
+    def start_mock(self, wait_s: float = 15.0) -> None:
+        plant = self.state.plant
+        folder = self._next_dir("mock")
+        p = self._start("mock", plant.name, [
+            "mock-robot", "--address", plant.ip, "--trace", str(folder / "robot-trace.csv"),
+            "--stats", str(folder / "robot-stats.json")])
+        _wait_listening(plant.netns, plant.ip, 30004, wait_s, lambda: p.poll() is None)
+
+    def start_controller(self) -> None:
+        s, ctl = self.case.settings, self.state.controller
+        self._start("controller", ctl.name, [
+            "serve", "--bind", f"{ctl.ip}:{CONTROL_PORT}", "--controller", s.controller,
+            "--horizon", str(s.horizon), "--solver", s.solver, "--motion", self.case.motion,
+            "--log", str(self._next_dir("controller")),
+            *self._common()])
+
+    def start_plant(self) -> None:
+        s, ctl, plant = self.case.settings, self.state.controller, self.state.plant
+        robot = f"ur:{plant.ip}" if self.robot == "mock" else self.robot
+        self._start("plant", plant.name, [
+            "client", "--server", f"{ctl.ip}:{CONTROL_PORT}", "--bind", f"{plant.ip}:{PLANT_PORT}",
+            "--robot", robot, "--watchdog-ms", str(s.watchdog_s * 1e3),
+            "--log", str(self._next_dir("plant")),
+            *self._common()])
+
+    def start(self) -> None:
+        if self.robot == "mock":
+            self.start_mock()
+        self.start_controller()
+        self.start_plant()
+
+    def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
+        p = self.get(name)
+        if p is not None and p.poll() is None:
+            p.send_signal(sig)
+            p.wait()
+
+    def stop(self, timeout_s: float = STOP_TIMEOUT_S) -> dict[str, int | None]:
         codes: dict[str, int | None] = {}
-        for name in order:
-            p = self.get(name)
-            if p is None:
-                continue
+        order = {"plant": 0, "controller": 1, "mock": 2}
+        for name, p in sorted(self.items, key=lambda item: order.get(item[0], 3)):
             if p.poll() is None:
                 with contextlib.suppress(ProcessLookupError):
                     p.send_signal(signal.SIGTERM)
@@ -90,10 +158,6 @@ class _Procs:
                     p.wait()
             codes[name] = p.returncode
         return codes
-
-
-def _python() -> list[str]:
-    return [sys.executable, "-m", "nmpc_testbed"]
 
 
 def _wait_listening(netns: str, address: str, port: int, timeout_s: float,
@@ -148,40 +212,21 @@ def run_case_lab(case: Case, out: Path, options: LabOptions | None = None, *,
         folder.finish("partial", error="the testbed could not be brought up or shaped")
         raise
     st = topo.load_state(opt.testbed)
-    procs = _Procs()
     keydir = Path(tempfile.mkdtemp(prefix="nmpc-run-key-"))
     status = "complete"
     error: str | None = None
     interrupted = False
     codes: dict[str, int | None] = {}
+    loop: LabLoop | None = None
     t0_ns = 0
     try:
         from nmpc_testbed import wire
 
         key = keydir / "key"
         wire.generate_key(key)
-        s = case.settings
-        ctl, plant = st.controller, st.plant
-        robot_spec = opt.robot
-        if opt.robot == "mock":
-            procs.start("mock", opt.testbed, plant.name, _python() + [
-                "mock-robot", "--address", plant.ip, "--trace", str(logs / "robot-trace.csv"),
-                "--stats", str(logs / "robot-stats.json")], logs / "mock.log")
-            _wait_listening(plant.netns, plant.ip, 30004, 15.0,
-                            lambda: procs.get("mock").poll() is None)
-            robot_spec = f"ur:{plant.ip}"
-        t0_ns = time.time_ns() + round(STARTUP_S * 1e9)
-        common = ["--key", str(key), "--t0-ns", str(t0_ns), "--duration", str(case.duration_s),
-                  "--dt-ms", str(s.dt_s * 1e3), "--compensation", s.compensation, "--json",
-                  "--rt-priority", str(RT_PRIORITY)]
-        procs.start("controller", opt.testbed, ctl.name, _python() + [
-            "serve", "--bind", f"{ctl.ip}:{CONTROL_PORT}", "--controller", s.controller,
-            "--horizon", str(s.horizon), "--solver", s.solver, "--motion", case.motion,
-            "--log", str(logs), *common], logs / "controller.out")
-        procs.start("plant", opt.testbed, plant.name, _python() + [
-            "client", "--server", f"{ctl.ip}:{CONTROL_PORT}", "--bind", f"{plant.ip}:{PLANT_PORT}",
-            "--robot", robot_spec, "--watchdog-ms", str(s.watchdog_s * 1e3), "--log", str(logs),
-            *common], logs / "plant.out")
+        loop = LabLoop(opt.testbed, case, logs, key, robot=opt.robot)
+        t0_ns = loop.t0_ns
+        loop.start()
         schedule = list(case.profile.schedule)
         end_ns = t0_ns + round((case.duration_s + TAIL_S) * 1e9)
         while True:
@@ -193,11 +238,11 @@ def run_case_lab(case: Case, out: Path, options: LabOptions | None = None, *,
             if progress is not None:
                 progress(min(1.0, max(0.0, (now - t0_ns) / 1e9 / case.duration_s)))
             for name in ("plant", "controller"):
-                p = procs.get(name)
+                p = loop.get(name)
                 if p is not None and p.poll() is not None and now < end_ns:
                     raise RunError(f"the {name} node exited early (code {p.returncode}); "
                                    f"see {logs / (name + '.out')}")
-            if procs.get("plant").poll() is not None and procs.get("controller").poll() is not None:
+            if loop.get("plant").poll() is not None and loop.get("controller").poll() is not None:
                 break
             if now > end_ns + round(STOP_TIMEOUT_S * 1e9):
                 raise RunError("the nodes did not finish on time")
@@ -211,7 +256,7 @@ def run_case_lab(case: Case, out: Path, options: LabOptions | None = None, *,
             raise
     finally:
         # The plant first: it stops the robot before anything else goes away.
-        codes = procs.stop(("plant", "controller", "mock"))
+        codes = loop.stop() if loop is not None else {}
         shutil.rmtree(keydir, ignore_errors=True)
         restore_error = None
         try:
