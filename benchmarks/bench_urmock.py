@@ -8,13 +8,16 @@ speedJ to the state change the receive interface shows.
 
 Goals: mock tick interval p99 <= 2.2 ms and p99.9 <= 3 ms (from the mock's own stats),
 no gap in the controller clock (stats, trace and wire), 15,000 speedJ calls without a
-failure. The host is shared: rerun when it is quiet before quoting numbers.
+failure. The host is shared: rerun when it is quiet before quoting numbers. To tell the
+host from the mock, a bare 500 Hz sleep loop runs alongside at the same priority and the
+CPU time the hypervisor stole is printed.
 
 Run: ``python -m benchmarks bench_urmock`` (or ``python -m benchmarks.bench_urmock``).
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import json
 import math
@@ -83,6 +86,27 @@ def _client(address: str, calls: int, steps: int) -> dict:
             "connected_throughout": bool(connected), "latencies_s": latencies}
 
 
+def _baseline(seconds: float) -> dict:
+    """Runs in its own process next to the mock: the same absolute-deadline 500 Hz sleep
+    at the same scheduling, doing nothing else. What it misses, the host took."""
+    import os as _os
+
+    with contextlib.suppress(OSError):
+        _os.sched_setscheduler(0, _os.SCHED_FIFO, _os.sched_param(10))
+    period = 2_000_000
+    starts = []
+    deadline = time.monotonic_ns() + period
+    end = deadline + int(seconds * 1e9)
+    while deadline < end:
+        while (now := time.monotonic_ns()) < deadline:
+            time.sleep((deadline - now) / 1e9)
+        starts.append(now)
+        deadline += period
+    iv = np.diff(starts) / 1e6
+    return {"p99_ms": float(np.percentile(iv, 99)), "p999_ms": float(np.percentile(iv, 99.9)),
+            "max_ms": float(iv.max()), "n": int(iv.size)}
+
+
 class _Watcher(threading.Thread):
     def __init__(self, address: str) -> None:
         super().__init__(daemon=True)
@@ -134,11 +158,17 @@ def main() -> list[Goal]:
     mock.start()
     watcher = _Watcher(mock.address)
     watcher.start()
+    baseline = subprocess.Popen([sys.executable, "-m", "benchmarks.bench_urmock", "baseline",
+                                 str(SOAK_CALLS * 0.002)], stdout=subprocess.PIPE, text=True)
     try:
         out = subprocess.run([sys.executable, "-m", "benchmarks.bench_urmock", "client",
                               mock.address, str(SOAK_CALLS), str(LATENCY_STEPS)],
                              capture_output=True, text=True, timeout=600)
+        base = json.loads(baseline.communicate(timeout=120)[0].strip().splitlines()[-1])
     finally:
+        if baseline.poll() is None:
+            baseline.kill()
+            baseline.wait()
         watcher.done.set()
         mock.stop()
         watcher.join(5)
@@ -167,6 +197,8 @@ def main() -> list[Goal]:
           f"{ticks['interval_p99_ms']:.3f}  p99.9 {ticks['interval_p999_ms']:.3f}  max "
           f"{ticks['interval_max_ms']:.3f} ms; late {ticks['late_ticks']}, missed "
           f"{ticks['missed_ticks']}, stalls {ticks['stalls']}")
+    print(f"  a bare 500 Hz sleep loop at the same time and priority (the host's share): "
+          f"p99 {base['p99_ms']:.3f}  p99.9 {base['p999_ms']:.3f}  max {base['max_ms']:.3f} ms")
     print(f"  work per tick median {ticks['work_median_ms']:.3f}  p99 {ticks['work_p99_ms']:.3f}"
           f"  max {ticks['work_max_ms']:.3f} ms")
     print(f"  commands {stats['commands']}, program ends {stats['program_ends']}, "
@@ -197,6 +229,8 @@ def main() -> list[Goal]:
 if __name__ == "__main__":
     if len(sys.argv) >= 2 and sys.argv[1] == "client":
         print(json.dumps(_client(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))))
+    elif len(sys.argv) >= 2 and sys.argv[1] == "baseline":
+        print(json.dumps(_baseline(float(sys.argv[2]))))
     else:
         for g in main():
             print(f"{'met ' if g.met else 'MISS'}  {g.name}: {g.measured_text} (goal {g.goal_text})")
