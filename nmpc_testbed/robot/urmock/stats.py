@@ -70,7 +70,7 @@ class TickStats:
         self._prev_start_ns = start_ns
         if prev is None:
             return
-        interval = start_ns - prev
+        interval = max(0, start_ns - prev)  # monotonic, but never index from the end
         if interval > self.max_interval_ns:
             self.max_interval_ns = interval
         self._hist[min(interval // BIN_NS, N_BINS)] += 1
