@@ -13,8 +13,10 @@ from typing import Any, Protocol
 
 import numpy as np
 
-# Default controller period and horizon. N = 30 steps of 50 ms span 1.5 s, the settling
-# scale of the paper's motions under these weights (see benchmarks/tune_control.py dt).
+# Default controller period and horizon. Under 100 ms forward + 100 ms backward delay the
+# ISE of the experiments' multi-step falls with N until N dt is about 1-1.25 s and is flat
+# after (python -m benchmarks.tune_control dt): with 50 ms, N = 30 (1.5 s) sits on the
+# plateau, as in the paper's horizon study; with 20 ms it would still be falling.
 DEFAULT_DT_S = 0.05
 DEFAULT_HORIZON = 30
 
