@@ -75,6 +75,9 @@ def serve(
     motion: str = typer.Option("sine", "--motion", help="Reference motion: sine or multistep."),
     start_in: float = typer.Option(3.0, "--start-in", help="Seconds from now until the motion starts."),
     t0_ns: int = typer.Option(None, "--t0-ns", help="Wall-clock ns the motion starts (overrides --start-in)."),
+    t0_file: Path = typer.Option(None, "--t0-file", help="Read the start time (wall-clock ns) from this file "
+                                 "once it appears (a runner writes it when every node is ready)."),
+    ready_file: Path = typer.Option(None, "--ready-file", help="Write this file once the node is up."),
     duration: float = typer.Option(None, "--duration", help="Seconds of motion, then stop (default: until Ctrl-C)."),
     max_age_ms: float = typer.Option(2000.0, "--max-age-ms", help="Older packets are rejected as stale."),
     log: Path = typer.Option(None, "--log", help="Folder for controller.csv and controller.json."),
@@ -84,11 +87,13 @@ def serve(
     """Run the controller node (the server) on this host: state in, control out."""
     from nmpc_testbed.nodes.process import CONTROL_PORT, NodeConfig, run_controller
 
+    if t0_ns is None and t0_file is None:
+        t0_ns = time.time_ns() + round(start_in * 1e9)
     cfg = NodeConfig(settings=_settings(controller, compensation, horizon, dt_ms, solver, 100.0),
                      key=_key(key, insecure), bind=_hostport(bind, CONTROL_PORT, "--bind"),
-                     t0_ns=t0_ns or time.time_ns() + round(start_in * 1e9), motion=motion,
-                     duration_s=duration, log_dir=log, max_age_s=max_age_ms / 1e3,
-                     rt_priority=rt_priority or None)
+                     t0_ns=t0_ns, motion=motion, duration_s=duration, log_dir=log,
+                     max_age_s=max_age_ms / 1e3, rt_priority=rt_priority or None,
+                     ready_file=ready_file, t0_file=t0_file)
     report = run_controller(cfg)
     _print_report(report, as_json)
     return 0
@@ -103,6 +108,8 @@ def client(
     dt_ms: float = _DT,
     watchdog_ms: float = typer.Option(100.0, "--watchdog-ms", help="Stop the robot when no valid control came for this long."),
     t0_ns: int = typer.Option(None, "--t0-ns", help="Wall-clock ns the motion starts (to stop after --duration)."),
+    t0_file: Path = typer.Option(None, "--t0-file", help="Read the start time from this file once it appears."),
+    ready_file: Path = typer.Option(None, "--ready-file", help="Write this file once the node is up."),
     duration: float = typer.Option(None, "--duration", help="Seconds after t0 to stop (default: until Ctrl-C)."),
     max_age_ms: float = typer.Option(2000.0, "--max-age-ms"),
     log: Path = typer.Option(None, "--log", help="Folder for plant.csv and plant.json."),
@@ -113,9 +120,11 @@ def client(
     from nmpc_testbed.nodes.process import CONTROL_PORT, PLANT_PORT, NodeConfig, run_plant_node
 
     settings = _settings("mpc", compensation, 30, dt_ms, "daqp", watchdog_ms)
+    if t0_ns is None and t0_file is None:
+        t0_ns = time.time_ns()
     cfg = NodeConfig(settings=settings, key=_key(key, insecure), bind=_hostport(bind, PLANT_PORT, "--bind"),
-                     t0_ns=t0_ns or time.time_ns(), duration_s=duration, log_dir=log,
-                     max_age_s=max_age_ms / 1e3, rt_priority=rt_priority or None)
+                     t0_ns=t0_ns, duration_s=duration, log_dir=log, max_age_s=max_age_ms / 1e3,
+                     rt_priority=rt_priority or None, ready_file=ready_file, t0_file=t0_file)
     report = run_plant_node(cfg, _hostport(server, CONTROL_PORT, "--server"), robot)
     _print_report(report, as_json)
     return 0

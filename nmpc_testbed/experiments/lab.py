@@ -38,9 +38,12 @@ from nmpc_testbed.experiments.runner import _headline, case_meta, score
 from nmpc_testbed.nodes.process import CONTROL_PORT, PLANT_PORT, TAIL_S
 from nmpc_testbed.profiles import impairment_to_table
 
-# From launch to the start of the motion: imports (about 1 s each), ur-rtde's connect
-# and script upload, then a closed loop holding still for a while before it moves.
-STARTUP_S = 4.0
+# Once every node is up, the loop runs closed, holding still, this long before the
+# motion starts (as the sim's warm-up).
+WARMUP_S = 1.0
+# How long the nodes may take to come up (imports, ur-rtde's connect and script upload;
+# the UML guest is slow).
+READY_TIMEOUT_S = 90.0
 STOP_TIMEOUT_S = 10.0
 # The nodes run SCHED_FIFO like the mock and the userspace engine (nmpc_testbed.realtime).
 RT_PRIORITY = 10
@@ -66,13 +69,14 @@ class LabLoop:
     """
 
     def __init__(self, testbed: str, case: Case, logs: Path, key: Path, *, robot: str = "mock",
-                 t0_ns: int | None = None, duration_s: float | None = None) -> None:
+                 duration_s: float | None = None) -> None:
         from nmpc_testbed.lab.topology import load_state
 
         self.testbed, self.case, self.logs, self.key = testbed, case, logs, key
         self.state = load_state(testbed)
         self.robot = robot
-        self.t0_ns = t0_ns if t0_ns is not None else time.time_ns() + round(STARTUP_S * 1e9)
+        self.t0_ns: int | None = None  # set by ``go`` once every node is ready
+        self.t0_file = logs / "t0"
         self.duration_s = case.duration_s if duration_s is None else duration_s
         self.items: list[tuple[str, subprocess.Popen]] = []
         self.starts: dict[str, int] = {}
@@ -101,11 +105,12 @@ class LabLoop:
         """The latest process of that name."""
         return next((p for n, p in reversed(self.items) if n == name), None)
 
-    def _common(self) -> list[str]:
+    def _common(self, name: str) -> list[str]:
         s = self.case.settings
-        return ["--key", str(self.key), "--t0-ns", str(self.t0_ns), "--duration", str(self.duration_s),
-                "--dt-ms", str(s.dt_s * 1e3), "--compensation", s.compensation, "--json",
-                "--rt-priority", str(RT_PRIORITY)]
+        return ["--key", str(self.key), "--t0-file", str(self.t0_file),
+                "--ready-file", str(self._next_dir(name) / f"{name}.ready"),
+                "--duration", str(self.duration_s), "--dt-ms", str(s.dt_s * 1e3),
+                "--compensation", s.compensation, "--json", "--rt-priority", str(RT_PRIORITY)]
 
     def start_mock(self, wait_s: float = 15.0) -> None:
         plant = self.state.plant
@@ -120,8 +125,7 @@ class LabLoop:
         self._start("controller", ctl.name, [
             "serve", "--bind", f"{ctl.ip}:{CONTROL_PORT}", "--controller", s.controller,
             "--horizon", str(s.horizon), "--solver", s.solver, "--motion", self.case.motion,
-            "--log", str(self._next_dir("controller")),
-            *self._common()])
+            "--log", str(self._next_dir("controller")), *self._common("controller")])
 
     def start_plant(self) -> None:
         s, ctl, plant = self.case.settings, self.state.controller, self.state.plant
@@ -129,14 +133,37 @@ class LabLoop:
         self._start("plant", plant.name, [
             "client", "--server", f"{ctl.ip}:{CONTROL_PORT}", "--bind", f"{plant.ip}:{PLANT_PORT}",
             "--robot", robot, "--watchdog-ms", str(s.watchdog_s * 1e3),
-            "--log", str(self._next_dir("plant")),
-            *self._common()])
+            "--log", str(self._next_dir("plant")), *self._common("plant")])
 
     def start(self) -> None:
+        """Start every process, wait until all are ready, then set the motion going."""
         if self.robot == "mock":
             self.start_mock()
         self.start_controller()
         self.start_plant()
+        self.wait_ready(("controller", "plant"))
+        self.go()
+
+    def wait_ready(self, names: tuple[str, ...], timeout_s: float = READY_TIMEOUT_S) -> None:
+        deadline = time.monotonic() + timeout_s
+        for name in names:
+            ready = self.log_dir(name) / f"{name}.ready"
+            while not ready.exists():
+                p = self.get(name)
+                if p is not None and p.poll() is not None:
+                    raise RunError(f"the {name} node exited while starting (code {p.returncode}); "
+                                   f"see {self.log_dir(name) / (name + '.out')}")
+                if time.monotonic() > deadline:
+                    raise RunError(f"the {name} node was not ready within {timeout_s:g} s")
+                time.sleep(0.05)
+
+    def go(self) -> int:
+        """The motion starts ``WARMUP_S`` from now: tell the nodes (they read the file)."""
+        from nmpc_testbed.experiments.runfolder import atomic_write_bytes
+
+        self.t0_ns = time.time_ns() + round(WARMUP_S * 1e9)
+        atomic_write_bytes(self.t0_file, f"{self.t0_ns}\n".encode())
+        return self.t0_ns
 
     def kill(self, name: str, sig: int = signal.SIGKILL) -> None:
         p = self.get(name)
@@ -225,8 +252,8 @@ def run_case_lab(case: Case, out: Path, options: LabOptions | None = None, *,
         key = keydir / "key"
         wire.generate_key(key)
         loop = LabLoop(opt.testbed, case, logs, key, robot=opt.robot)
-        t0_ns = loop.t0_ns
         loop.start()
+        t0_ns = loop.t0_ns
         schedule = list(case.profile.schedule)
         end_ns = t0_ns + round((case.duration_s + TAIL_S) * 1e9)
         while True:

@@ -30,7 +30,7 @@ from nmpc_testbed.nodes.controller import ControllerCore
 from nmpc_testbed.nodes.plant import PlantCore
 from nmpc_testbed.nodes.settings import LoopSettings, make_controller
 from nmpc_testbed.profiles import Impairment, Profile
-from nmpc_testbed.robot.base import speed_command_for_acceleration
+from nmpc_testbed.robot.base import SpeedCommander
 from nmpc_testbed.robot.simulated import SimulatedRobot
 
 # Ethernet (14) + IPv4 (20) + UDP (8) around each datagram: what netem's rate sees.
@@ -120,6 +120,7 @@ def simulate(reference: Reference, profile: Profile, settings: LoopSettings, *,
     every = settings.ticks_per_state
     dt_tick = settings.robot_period_s
     stop_accel = settings.stop_accel_rad_s2
+    commander = SpeedCommander()
 
     k = 0
     while k < n_ticks:
@@ -157,18 +158,24 @@ def simulate(reference: Reference, profile: Profile, settings: LoopSettings, *,
             next_k = k + 1
         n = next_k - k
         lo, hi = k - first_trace, next_k - first_trace
-        batch = None if cmd.stop else robot.accelerate(cmd.u_rad_s2, n, dt_tick)
+        batch = None
+        if not cmd.stop:
+            commander.tick(state.qd_rad_s, cmd.u_rad_s2, dt_tick)  # (re)syncs with the robot
+            batch = robot.accelerate(cmd.u_rad_s2, n, dt_tick)
         if batch is not None:
             q_ticks, qd_ticks = batch
+            commander.advance(cmd.u_rad_s2, n, dt_tick)
         else:
             q_ticks, qd_ticks = np.empty((n, 6)), np.empty((n, 6))
             for i in range(n):
                 st_i = robot.read_state() if i else state
                 q_ticks[i], qd_ticks[i] = st_i.q_rad, st_i.qd_rad_s
                 if cmd.stop:
+                    commander.reset()
                     robot.stop(stop_accel)
                 else:
-                    qd_target, a = speed_command_for_acceleration(st_i.qd_rad_s, cmd.u_rad_s2, dt_tick)
+                    qd_target, a = (commander.revise(cmd.u_rad_s2, dt_tick) if i == 0 else
+                                    commander.tick(st_i.qd_rad_s, cmd.u_rad_s2, dt_tick))
                     robot.command_speed(qd_target, a, dt_tick)
                 robot.advance(dt_tick)
         if hi > 0:

@@ -23,7 +23,7 @@ from nmpc_testbed.errors import RobotError
 from nmpc_testbed.nodes.log import Log
 from nmpc_testbed.nodes.plant import Command, PlantCore
 from nmpc_testbed.nodes.server import RECV_BYTES
-from nmpc_testbed.robot.base import JointState, Robot, speed_command_for_acceleration
+from nmpc_testbed.robot.base import JointState, Robot, SpeedCommander
 
 TICK_COLUMNS = [
     ("t_ns", 1, True), ("mono_ns", 1, True), ("robot_time_s", 1, False), ("q_rad", 6, False),
@@ -64,22 +64,24 @@ class PlantLog:
 
 
 def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[str, int], *,
-              until_ns: int | None = None, should_stop: Callable[[], bool] = lambda: False,
+              until_ns: Callable[[], int | None] = lambda: None,
+              should_stop: Callable[[], bool] = lambda: False,
               clock_ns: Callable[[], int] = time.time_ns, log: PlantLog | None = None) -> dict:
-    """Run the plant loop until ``until_ns`` or ``should_stop()``. The robot is stopped
+    """Run the plant loop until ``until_ns()`` (None: not known yet) or ``should_stop()``. The robot is stopped
     when the loop ends, however it ends. A robot error marks the node faulty (state
     packets say so) until a read succeeds again: the adapter reconnects by itself."""
     s = core.settings
     period_ns = round(s.robot_period_s * 1e9)
     every = s.ticks_per_state
     stop_accel = s.stop_accel_rad_s2
+    commander = SpeedCommander()
     state: JointState | None = None
     k = 0
     late_ticks = 0
     sent = send_errors = 0
     next_tick = time.monotonic_ns()
 
-    def apply(cmd: Command, now_ns: int) -> None:
+    def apply(cmd: Command, now_ns: int, new_tick: bool) -> None:
         if state is None or core.fault:
             return
         try:
@@ -87,9 +89,13 @@ def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[
                 # A speed command to rest, not speedStop: speedStop blocks until the
                 # robot stands still, and the loop must keep listening for a controller
                 # that comes back.
+                commander.reset()
                 robot.command_speed(_REST, stop_accel, s.robot_period_s)
             else:
-                qd_target, a = speed_command_for_acceleration(state.qd_rad_s, cmd.u_rad_s2, s.robot_period_s)
+                if new_tick or not commander.running:
+                    qd_target, a = commander.tick(state.qd_rad_s, cmd.u_rad_s2, s.robot_period_s)
+                else:
+                    qd_target, a = commander.revise(cmd.u_rad_s2, s.robot_period_s)
                 robot.command_speed(qd_target, a, s.robot_period_s)
         except RobotError as e:
             core.fault = True
@@ -110,17 +116,15 @@ def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[
                     now = clock_ns()
                     if core.on_datagram(data, now):
                         cmd = core.command(now)
-                        # The velocity target is built on the robot's current velocity:
-                        # read it now, not at the last tick.
-                        with contextlib.suppress(RobotError):
-                            state = robot.read_state()
-                        apply(cmd, now)
+                        # The current tick's command again, with the new input.
+                        apply(cmd, now, new_tick=False)
                         if log is not None and not cmd.stop:
                             log.applied.append(clock_ns(), cmd.based_on_ns, core.echo_send_ns)
                 continue
             # The tick.
             now = clock_ns()
-            if until_ns is not None and now >= until_ns:
+            until = until_ns()
+            if until is not None and now >= until:
                 break
             if time.monotonic_ns() - next_tick > period_ns:
                 late_ticks += 1
@@ -132,7 +136,7 @@ def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[
                 if log is not None:
                     log.error(f"{now}: {e}")
             cmd = core.command(now)
-            apply(cmd, now)
+            apply(cmd, now, new_tick=True)
             if k % every == 0 and state is not None:
                 try:
                     sock.sendto(core.state_datagram(now, clock_ns(), state), server)

@@ -65,7 +65,7 @@ STATUS_CODES = {"optimal": 0, "fallback-shifted": 1, "fallback-gain": 2, "invali
 
 class ControllerCore:
     def __init__(self, settings: LoopSettings, controller: Controller, reference: Reference,
-                 encoder: wire.Encoder, decoder: wire.Decoder, *, t0_ns: int,
+                 encoder: wire.Encoder, decoder: wire.Decoder, *, t0_ns: int | None,
                  clock_ns: Callable[[], int] = time.time_ns, log: bool = True,
                  log_path: Path | None = None) -> None:
         self.settings = settings
@@ -75,6 +75,9 @@ class ControllerCore:
         self.decoder = decoder
         self.t0_ns = t0_ns
         self.clock_ns = clock_ns
+        # The node's own time base, fixed for its life (history, prediction); the motion's
+        # start t0 may become known later (``start``).
+        self._base_ns = t0_ns if t0_ns is not None else clock_ns()
         self.buffer = LatestBuffer() if settings.compensation == "none" else NewestBuffer()
         self.history = InputHistory()
         self.memory = None
@@ -87,8 +90,17 @@ class ControllerCore:
         self._dt_ns = round(settings.dt_s * 1e9)
 
     def _t(self, ns: int) -> float:
-        """Run time in seconds (relative to the reference's start, for float precision)."""
-        return (ns - self.t0_ns) / 1e9
+        """Seconds on the node's own time base (small numbers: float precision)."""
+        return (ns - self._base_ns) / 1e9
+
+    def start(self, t0_ns: int) -> None:
+        """The reference motion starts at ``t0_ns``; until then it holds its start."""
+        self.t0_ns = t0_ns
+
+    def _motion_time(self, t_s: float) -> float:
+        if self.t0_ns is None:
+            return -1e9  # not started: every motion is at rest before its start
+        return t_s + (self._base_ns - self.t0_ns) / 1e9
 
     def on_datagram(self, data: bytes, now_ns: int, peer: object = None) -> bytes | None:
         """Handle one datagram; return the control datagram to send back, if any."""
@@ -121,7 +133,8 @@ class ControllerCore:
             segments = self.history.segments(t_sample, t_plan, forward_est,
                                              use_sequence=s.compensation == "sequence")
             x_hat = predict_state(x_s, t_sample, t_plan, segments)
-        ref = horizon_reference(self.reference, t_plan, self.controller.horizon, self.controller.dt_s)
+        ref = horizon_reference(self.reference, self._motion_time(t_plan), self.controller.horizon,
+                                self.controller.dt_s)
         step = self.controller.step(t_plan, x_hat, ref, self.memory)
         self.memory = step.memory
         self.status_counts[step.status] = self.status_counts.get(step.status, 0) + 1

@@ -10,6 +10,7 @@ first, then each node writes its logs (atomically) into its log folder:
 
 from __future__ import annotations
 
+import os
 import signal
 import time
 from dataclasses import dataclass
@@ -32,17 +33,60 @@ class NodeConfig:
     settings: LoopSettings
     key: bytes | None
     bind: tuple[str, int]
-    t0_ns: int  # wall-clock time (CLOCK_REALTIME) the reference motion starts
+    # Wall-clock time (CLOCK_REALTIME) the reference motion starts; or None with
+    # ``t0_file``: the runner writes it there once every node is ready.
+    t0_ns: int | None
     motion: str = "sine"
     duration_s: float | None = None  # of the motion; None: until signalled
     log_dir: Path | None = None
     max_age_s: float = 2.0
     rt_priority: int | None = None  # SCHED_FIFO for the loop (as root); None: normal
+    ready_file: Path | None = None  # written once the node is set up and its loop runs
+    t0_file: Path | None = None
+
+    def decoder(self) -> wire.Decoder:
+        age = round(self.max_age_s * 1e9)
+        return wire.Decoder(self.key, max_age_ns=age, max_future_ns=age)
+
+
+class StartTime:
+    """When the motion starts: given, or read from a file the runner writes (the nodes of
+    a lab run start at different speeds; the runner picks t0 once all are ready).
+    Looked at no more than every 50 ms."""
+
+    def __init__(self, cfg: NodeConfig, on_known=None) -> None:
+        self.cfg = cfg
+        self.t0_ns = cfg.t0_ns
+        self._on_known = on_known
+        self._next_look = 0.0
+        if self.t0_ns is not None and on_known:
+            on_known(self.t0_ns)
+
+    def get(self) -> int | None:
+        if self.t0_ns is None and self.cfg.t0_file is not None:
+            now = time.monotonic()
+            if now >= self._next_look:
+                self._next_look = now + 0.05
+                try:
+                    self.t0_ns = int(self.cfg.t0_file.read_text().strip())
+                except (OSError, ValueError):
+                    return None
+                if self._on_known:
+                    self._on_known(self.t0_ns)
+        return self.t0_ns
 
     def until_ns(self) -> int | None:
-        if self.duration_s is None:
+        t0 = self.get()
+        if t0 is None or self.cfg.duration_s is None:
             return None
-        return self.t0_ns + round((self.duration_s + TAIL_S) * 1e9)
+        return t0 + round((self.cfg.duration_s + TAIL_S) * 1e9)
+
+
+def _ready(cfg: NodeConfig) -> None:
+    if cfg.ready_file is not None:
+        from nmpc_testbed.experiments.runfolder import atomic_write_bytes
+
+        atomic_write_bytes(cfg.ready_file, f"{os.getpid()}\n".encode())
 
     def decoder(self) -> wire.Decoder:
         age = round(self.max_age_s * 1e9)
@@ -76,12 +120,14 @@ def run_controller(cfg: NodeConfig) -> dict[str, Any]:
     log_path = cfg.log_dir / "controller.csv" if cfg.log_dir else None
     core = ControllerCore(cfg.settings, controller, motion(cfg.motion), wire.Encoder(cfg.key),
                           cfg.decoder(), t0_ns=cfg.t0_ns, log_path=log_path)
+    start = StartTime(cfg, core.start)
     sock = bind_udp(*cfg.bind)
     notes = tune_process(cfg.rt_priority) if cfg.rt_priority else []
+    _ready(cfg)
     started = time.time_ns()
     stats: dict[str, Any] = {}
     try:
-        stats = serve(core, sock, until_ns=cfg.until_ns(), should_stop=stop)
+        stats = serve(core, sock, until_ns=start.until_ns, should_stop=stop)
     finally:
         sock.close()
         report = {
@@ -112,10 +158,12 @@ def run_plant_node(cfg: NodeConfig, server: tuple[str, int], robot_spec: str) ->
     robot = open_robot(robot_spec, watchdog_s=cfg.settings.watchdog_s)
     sock = bind_udp(*cfg.bind)
     notes = tune_process(cfg.rt_priority) if cfg.rt_priority else []
+    start = StartTime(cfg)
+    _ready(cfg)
     started = time.time_ns()
     stats: dict[str, Any] = {}
     try:
-        stats = run_plant(core, robot, sock, server, until_ns=cfg.until_ns(), should_stop=stop,
+        stats = run_plant(core, robot, sock, server, until_ns=start.until_ns, should_stop=stop,
                           log=log)
     finally:
         sock.close()

@@ -28,15 +28,18 @@ def bind_udp(address: str, port: int) -> socket.socket:
     return sock
 
 
-def serve(core: ControllerCore, sock: socket.socket, *, until_ns: int | None = None,
+def serve(core: ControllerCore, sock: socket.socket, *,
+          until_ns: Callable[[], int | None] = lambda: None,
           should_stop: Callable[[], bool] = lambda: False,
           clock_ns: Callable[[], int] = time.time_ns) -> dict:
-    """Run until ``until_ns`` (clock_ns time) or ``should_stop()``; return counters."""
+    """Run until ``until_ns()`` (clock_ns time; None: not known yet) or ``should_stop()``;
+    return counters."""
     poller = select.poll()
     poller.register(sock, select.POLLIN)
     sent = send_errors = 0
     while not should_stop():
-        if until_ns is not None and clock_ns() >= until_ns:
+        until = until_ns()
+        if until is not None and clock_ns() >= until:
             break
         if not poller.poll(100):
             continue
