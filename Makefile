@@ -24,10 +24,12 @@ test: setup lint
 # One slow CPU there: list the test files that need real netem (add yours).
 UML_TESTS ?= tests/lab/test_lifecycle.py tests/lab/test_impairment.py \
   tests/lab/test_bad_input.py tests/lab/test_physical.py tests/lab/test_cli_lab.py \
-  tests/unit/test_lab_netem.py
+  tests/unit/test_lab_netem.py tests/lab/test_run_lab.py
+# NMPC_LAB_ROBOT=sim: the guest's one emulated CPU cannot keep the mock's 500 Hz (see
+# tests/lab/test_run_lab.py); the closed loop there runs on the plant node's own robot.
 test-uml: setup
-	scripts/uml/run.sh -- env NMPC_TESTBED_ENGINE=netem $(PY) -m pytest -q -p no:cacheprovider \
-	  $(UML_TESTS)
+	scripts/uml/run.sh -- env NMPC_TESTBED_ENGINE=netem NMPC_LAB_ROBOT=sim $(PY) -m pytest -q \
+	  -p no:cacheprovider $(UML_TESTS)
 
 lint: setup
 	$(VENV)/bin/ruff check nmpc_testbed tests benchmarks

@@ -113,6 +113,8 @@ def run(
     name: str = typer.Option("nt", "--name", help="Testbed to use; brought up (and removed after) if it is not up."),
     topology: str = typer.Option("two-host", "--topology", help="Topology for a testbed this run brings up."),
     engine: str = typer.Option("auto", "--engine", help="auto, netem or userspace (for a testbed this run brings up)."),
+    robot_watchdog_ms: float = typer.Option(None, "--robot-watchdog-ms",
+                                            help="The robot's own watchdog on the plant node (default: --watchdog-ms)."),
     as_json: bool = _JSON,
 ) -> int:
     """Run an experiment in the lab: real namespaces, bridge, impairment, UDP, ur-rtde and robot (or mock)."""
@@ -142,7 +144,9 @@ def run(
             for i, case in enumerate(cases):
                 bar.update(task, description=f"lab {experiment}: {case.name} ({i + 1}/{len(cases)})")
                 target = out if len(cases) == 1 else out / case.name
-                rows.append(run_case_lab(case, target, LabOptions(testbed=name, robot=robot),
+                opts = LabOptions(testbed=name, robot=robot,
+                                  robot_watchdog_s=robot_watchdog_ms / 1e3 if robot_watchdog_ms else None)
+                rows.append(run_case_lab(case, target, opts,
                                          progress=lambda f, i=i: bar.update(task, completed=i + f)))
     finally:
         if created:

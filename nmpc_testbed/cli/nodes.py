@@ -107,6 +107,9 @@ def client(
     compensation: str = typer.Option("paper", "--compensation", help="paper, sequence or none (as the server)."),
     dt_ms: float = _DT,
     watchdog_ms: float = typer.Option(100.0, "--watchdog-ms", help="Stop the robot when no valid control came for this long."),
+    robot_watchdog_ms: float = typer.Option(None, "--robot-watchdog-ms",
+                                            help="The robot's own watchdog on this node (ur-rtde setWatchdog): "
+                                            "it stops the robot if this node dies (default: --watchdog-ms)."),
     t0_ns: int = typer.Option(None, "--t0-ns", help="Wall-clock ns the motion starts (to stop after --duration)."),
     t0_file: Path = typer.Option(None, "--t0-file", help="Read the start time from this file once it appears."),
     ready_file: Path = typer.Option(None, "--ready-file", help="Write this file once the node is up."),
@@ -125,7 +128,8 @@ def client(
     cfg = NodeConfig(settings=settings, key=_key(key, insecure), bind=_hostport(bind, PLANT_PORT, "--bind"),
                      t0_ns=t0_ns, duration_s=duration, log_dir=log, max_age_s=max_age_ms / 1e3,
                      rt_priority=rt_priority or None, ready_file=ready_file, t0_file=t0_file)
-    report = run_plant_node(cfg, _hostport(server, CONTROL_PORT, "--server"), robot)
+    report = run_plant_node(cfg, _hostport(server, CONTROL_PORT, "--server"), robot,
+                            robot_watchdog_s=robot_watchdog_ms / 1e3 if robot_watchdog_ms else None)
     _print_report(report, as_json)
     return 0
 

@@ -56,6 +56,7 @@ class LabOptions:
     engine: str = "auto"
     robot: str = "mock"  # or ur:ADDRESS (a real robot reached from the plant host)
     keep_testbed: bool = False  # leave a testbed this run brought up
+    robot_watchdog_s: float | None = None  # the robot's watchdog on the plant node
 
 
 class LabLoop:
@@ -69,12 +70,17 @@ class LabLoop:
     """
 
     def __init__(self, testbed: str, case: Case, logs: Path, key: Path, *, robot: str = "mock",
-                 duration_s: float | None = None) -> None:
+                 duration_s: float | None = None, robot_watchdog_s: float | None = None,
+                 hosts=None) -> None:
+        """``hosts``: where the controller and plant hosts are (``.controller``, ``.plant``,
+        each with ``.name``, ``.ip`` and ``.netns``); default: the testbed's state file.
+        Another source serves a bridge this host does not own (e.g. a UML guest's)."""
         from nmpc_testbed.lab.topology import load_state
 
         self.testbed, self.case, self.logs, self.key = testbed, case, logs, key
-        self.state = load_state(testbed)
+        self.state = hosts if hosts is not None else load_state(testbed)
         self.robot = robot
+        self.robot_watchdog_s = robot_watchdog_s
         self.t0_ns: int | None = None  # set by ``go`` once every node is ready
         self.t0_file = logs / "t0"
         self.duration_s = case.duration_s if duration_s is None else duration_s
@@ -89,15 +95,15 @@ class LabLoop:
     def _next_dir(self, name: str) -> Path:
         return self.log_dir(name, self.starts.get(name, 0) + 1)
 
-    def _start(self, name: str, host: str, argv: list[str]) -> subprocess.Popen:
-        from nmpc_testbed.lab.topology import run_in_host
+    def _start(self, name: str, host, argv: list[str]) -> subprocess.Popen:
+        from nmpc_testbed.lab.netns import run_in_netns
 
         folder = self._next_dir(name)
         folder.mkdir(parents=True, exist_ok=True)
         self.starts[name] = self.starts.get(name, 0) + 1
         with open(folder / f"{name}.out", "wb") as f:  # the child keeps its own descriptor
-            p = run_in_host(self.testbed, host, [sys.executable, "-m", "nmpc_testbed", *argv],
-                            stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
+            p = run_in_netns(host.netns, [sys.executable, "-m", "nmpc_testbed", *argv],
+                             stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
         self.items.append((name, p))
         return p
 
@@ -115,14 +121,14 @@ class LabLoop:
     def start_mock(self, wait_s: float = 15.0) -> None:
         plant = self.state.plant
         folder = self._next_dir("mock")
-        p = self._start("mock", plant.name, [
+        p = self._start("mock", plant, [
             "mock-robot", "--address", plant.ip, "--trace", str(folder / "robot-trace.csv"),
             "--stats", str(folder / "robot-stats.json")])
         _wait_listening(plant.netns, plant.ip, 30004, wait_s, lambda: p.poll() is None)
 
     def start_controller(self) -> None:
         s, ctl = self.case.settings, self.state.controller
-        self._start("controller", ctl.name, [
+        self._start("controller", ctl, [
             "serve", "--bind", f"{ctl.ip}:{CONTROL_PORT}", "--controller", s.controller,
             "--horizon", str(s.horizon), "--solver", s.solver, "--motion", self.case.motion,
             "--log", str(self._next_dir("controller")), *self._common("controller")])
@@ -130,9 +136,10 @@ class LabLoop:
     def start_plant(self) -> None:
         s, ctl, plant = self.case.settings, self.state.controller, self.state.plant
         robot = f"ur:{plant.ip}" if self.robot == "mock" else self.robot
-        self._start("plant", plant.name, [
+        self._start("plant", plant, [
             "client", "--server", f"{ctl.ip}:{CONTROL_PORT}", "--bind", f"{plant.ip}:{PLANT_PORT}",
             "--robot", robot, "--watchdog-ms", str(s.watchdog_s * 1e3),
+            *(["--robot-watchdog-ms", str(self.robot_watchdog_s * 1e3)] if self.robot_watchdog_s else []),
             "--log", str(self._next_dir("plant")), *self._common("plant")])
 
     def start(self) -> None:
@@ -251,7 +258,8 @@ def run_case_lab(case: Case, out: Path, options: LabOptions | None = None, *,
 
         key = keydir / "key"
         wire.generate_key(key)
-        loop = LabLoop(opt.testbed, case, logs, key, robot=opt.robot)
+        loop = LabLoop(opt.testbed, case, logs, key, robot=opt.robot,
+                       robot_watchdog_s=opt.robot_watchdog_s)
         loop.start()
         t0_ns = loop.t0_ns
         schedule = list(case.profile.schedule)
@@ -310,6 +318,12 @@ def _finish(folder: RunFolder, case: Case, t0_ns: int, status: str, error: str |
                              "engine_counters": counters}
     if restore_error:
         extra["restore_error"] = restore_error
+    # A node or the mock that did not end cleanly (a crash, a kill) makes the run partial,
+    # whatever the logs look like.
+    failed = {n: c for n, c in codes.items() if c not in (0, None)}
+    if failed and status == "complete":
+        status = "partial"
+        error = "exited abnormally: " + ", ".join(f"{n} (code {c})" for n, c in failed.items())
     row: dict[str, Any] = {"case": case.name, **case.labels}
     try:
         trace = assemble_trace(logs, case, t0_ns)

@@ -145,7 +145,10 @@ def run_controller(cfg: NodeConfig) -> dict[str, Any]:
     return report
 
 
-def run_plant_node(cfg: NodeConfig, server: tuple[str, int], robot_spec: str) -> dict[str, Any]:
+def run_plant_node(cfg: NodeConfig, server: tuple[str, int], robot_spec: str,
+                   robot_watchdog_s: float | None = None) -> dict[str, Any]:
+    """The plant node. ``robot_watchdog_s``: the robot's own watchdog on this node (it
+    stops the robot when the node itself dies); default the node's control watchdog."""
     from nmpc_testbed.nodes.client import PlantLog, run_plant
     from nmpc_testbed.nodes.plant import PlantCore
     from nmpc_testbed.nodes.server import bind_udp
@@ -155,7 +158,7 @@ def run_plant_node(cfg: NodeConfig, server: tuple[str, int], robot_spec: str) ->
     stop = _Stop()
     core = PlantCore(cfg.settings, wire.Encoder(cfg.key), cfg.decoder())
     log = PlantLog(cfg.log_dir)
-    robot = open_robot(robot_spec, watchdog_s=cfg.settings.watchdog_s)
+    robot = open_robot(robot_spec, watchdog_s=robot_watchdog_s or cfg.settings.watchdog_s)
     sock = bind_udp(*cfg.bind)
     notes = tune_process(cfg.rt_priority) if cfg.rt_priority else []
     start = StartTime(cfg)

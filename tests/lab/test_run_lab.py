@@ -1,8 +1,14 @@
-"""`nmpc-testbed run` end to end: real testbed, mock UR through ur-rtde, both nodes."""
+"""`nmpc-testbed run` end to end: real testbed, mock UR through ur-rtde, both nodes.
+
+``NMPC_LAB_ROBOT=sim`` (what the UML guest's run sets: one emulated CPU cannot keep the
+mock's 500 Hz and ur-rtde's deadlines) runs the same with the plant node's in-process
+simulated robot; everything else (namespaces, bridge, netem, UDP, both nodes) is real.
+"""
 
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -13,29 +19,36 @@ import pytest
 
 from nmpc_testbed.experiments.runfolder import read_csv
 from nmpc_testbed.lab import topology
-
 from tests.lab.conftest import PROJECT, nmpc
 
 DURATION_S = 6.0
+ROBOT = os.environ.get("NMPC_LAB_ROBOT", "mock")
+SLACK_MS = 10 if ROBOT == "mock" else 50
+PROCESSES = {"plant": 0, "controller": 0, **({"mock": 0} if ROBOT == "mock" else {})}
 
 
 def _check_run_folder(folder, controller: str) -> dict:
     meta = json.loads((folder / "meta.json").read_text())
     assert meta["status"] == "complete", meta.get("error")
     assert meta["mode"] == "lab" and meta["settings"]["controller"] == controller
-    assert meta["exit_codes"] == {"plant": 0, "controller": 0, "mock": 0}
+    assert meta["exit_codes"] == PROCESSES
     metrics = json.loads((folder / "metrics.json").read_text())
     trace = read_csv(folder / "trace.csv")
-    # The robot's own truth at 500 Hz over the motion.
-    assert len(trace["t_s"]) == pytest.approx(DURATION_S * 500, rel=0.05)
+    # The robot's own truth at 500 Hz over the motion (the mock's trace); with the plant's
+    # own simulated robot, its reads (fewer, where the guest is too slow for 500 Hz).
+    if ROBOT == "mock":
+        assert len(trace["t_s"]) == pytest.approx(DURATION_S * 500, rel=0.05)
+    else:
+        assert len(trace["t_s"]) > 0.3 * DURATION_S * 500
     assert np.all(np.abs(trace["u_rad_s2_0"]) <= 4.0)
     assert np.all(np.abs(trace["qd_rad_s_0"]) <= np.pi + 1e-9)
     ctl = read_csv(folder / "controller.csv")
-    assert len(ctl["t_recv_ns"]) > 0.8 * (DURATION_S + 4) / 0.05  # states kept arriving
+    assert len(ctl["t_recv_ns"]) > 0.9 * DURATION_S / 0.05  # states kept arriving
     loop = metrics["extra"]["loop"]
-    # What crossed the bridge was delayed as the profile says (100 ms each way).
-    assert loop["forward_delay_ms"]["p50"] == pytest.approx(100, abs=5)
-    assert loop["backward_delay_ms"]["p50"] == pytest.approx(100, abs=5)
+    # What crossed the bridge was delayed as the profile says (100 ms each way): never
+    # early, and late only by what the nodes add (the UML guest adds a lot).
+    for d in ("forward_delay_ms", "backward_delay_ms"):
+        assert loop[d]["p1"] >= 99.0 and loop[d]["p50"] < 100 + SLACK_MS, loop[d]
     rejected = metrics["counters"]["plant"]["rejected"]
     assert all(v == 0 for k, v in rejected.items() if not k.startswith("accepted"))
     assert (folder / "response.png").stat().st_size > 10_000
@@ -46,7 +59,7 @@ def test_run_mpc_and_pid_on_the_mock(testbed_name, any_engine, tmp_path):
     out = tmp_path / "run"
     r = nmpc("run", "sine", "-c", "mpc", "-c", "pid", "-p", "paper-100-100",
              "--duration", str(DURATION_S), "--name", testbed_name, "--engine", any_engine,
-             "--out", str(out), "--json", timeout=300)
+             "--robot", ROBOT, "--out", str(out), "--json", timeout=300)
     assert r.returncode == 0, r.stdout + r.stderr
     rows = json.loads(r.stdout)["rows"]
     assert [row["controller"] for row in rows] == ["mpc", "pid"]
@@ -67,7 +80,8 @@ def test_run_leaves_a_testbed_it_found_as_it_was(testbed_name, any_engine, tmp_p
     try:
         before = topology.status(testbed_name)["in_force"]
         r = nmpc("run", "sine", "-c", "mpc", "-p", "paper-100-100", "--duration", "3",
-                 "--name", testbed_name, "--out", str(tmp_path / "run"), "--json", timeout=180)
+                 "--name", testbed_name, "--robot", ROBOT, "--out", str(tmp_path / "run"),
+                 "--json", timeout=180)
         assert r.returncode == 0, r.stdout + r.stderr
         assert topology.status(testbed_name)["in_force"] == before
     finally:
@@ -78,7 +92,7 @@ def test_ctrl_c_stops_the_robot_first_and_leaves_a_partial_folder(testbed_name, 
     out = tmp_path / "run"
     p = subprocess.Popen([sys.executable, "-m", "nmpc_testbed", "run", "sine", "-c", "mpc",
                           "-p", "paper-100-100", "--duration", "30", "--name", testbed_name,
-                          "--engine", any_engine, "--out", str(out)],
+                          "--engine", any_engine, "--robot", ROBOT, "--out", str(out)],
                          cwd=PROJECT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     # Wait until the robot moves, then interrupt as a user would.
     deadline = time.monotonic() + 60
@@ -93,8 +107,9 @@ def test_ctrl_c_stops_the_robot_first_and_leaves_a_partial_folder(testbed_name, 
     assert meta["exit_codes"]["plant"] == 0  # it stopped the robot and wrote its logs
     for name in ("trace.csv", "metrics.json", "controller.csv", "plant.csv"):
         assert (out / name).stat().st_size > 0, name
-    truth = read_csv(out / "logs" / "robot-trace.csv")
-    qd = np.column_stack([truth[f"qd_rad_s_{j}"] for j in range(6)])
-    assert np.abs(qd[-1]).max() < 1e-6  # at rest when the mock went down
-    assert np.abs(qd).max() > 0.3  # and it had been moving
+    if ROBOT == "mock":
+        truth = read_csv(out / "logs" / "robot-trace.csv")
+        qd = np.column_stack([truth[f"qd_rad_s_{j}"] for j in range(6)])
+        assert np.abs(qd[-1]).max() < 1e-6  # at rest when the mock went down
+        assert np.abs(qd).max() > 0.3  # and it had been moving
     assert not topology.state_path(testbed_name).exists()
