@@ -112,8 +112,10 @@ def plot_experiment(exp_dir: Path, out: Path | None = None) -> Path:
     exp_dir = Path(exp_dir)
     summary = json.loads((exp_dir / "summary.json").read_text())
     info = summary["experiment"]
-    rows = summary["rows"]
     metric = info["metric"]
+    # Runs that did not finish (a partial lab run) have no scores to draw.
+    rows = [r for r in summary["rows"] if r.get(metric) is not None]
+    skipped = len(summary["rows"]) - len(rows)
     unit = "rad²"
     fig, ax = plt.subplots(figsize=(8, 5))
     title = f"{info['figure']} — {info['title']}\n{summary.get('settings_text', '')}"
@@ -142,10 +144,12 @@ def plot_experiment(exp_dir: Path, out: Path | None = None) -> Path:
     else:
         # Time responses of every run, overlaid (the paper's Fig. 5, 6, 10), each named
         # by what differs between them.
-        varying = [k for k in rows[0] if k not in ("case", "seed", "resumed") and k not in _METRIC_KEYS
-                   and len({str(r.get(k)) for r in rows}) > 1]
+        varying = [k for k in (rows[0] if rows else {}) if k not in ("case", "seed", "resumed")
+                   and k not in _METRIC_KEYS and len({str(r.get(k)) for r in rows}) > 1]
         first = True
         for r in rows:
+            if not (exp_dir / r["case"] / "trace.csv").exists():
+                continue
             cols = read_csv(exp_dir / r["case"] / "trace.csv")
             if first:
                 ax.plot(cols["t_s"], cols["q_ref_rad_0"], "k--", lw=1.2, label="reference")
@@ -156,6 +160,10 @@ def plot_experiment(exp_dir: Path, out: Path | None = None) -> Path:
         ax.set_xlabel("time [s]")
         ax.set_ylabel("joint 0 angle [rad]")
         ax.legend(fontsize=7, loc="upper right")
+    if skipped:
+        title += f"  ({skipped} unfinished run{'s' if skipped > 1 else ''} not shown)"
+    if not rows:
+        ax.text(0.5, 0.5, "no finished run", ha="center", va="center", transform=ax.transAxes)
     ax.grid(alpha=0.3)
     ax.set_title(title, fontsize=10)
     fig.tight_layout()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from nmpc_testbed.control.base import DEFAULT_DT_S, DEFAULT_HORIZON
 from nmpc_testbed.errors import ProfileError
 
 CONTROLLERS = ("mpc", "pid")
@@ -11,9 +12,6 @@ COMPENSATIONS = ("paper", "sequence", "none")
 SOLVERS = ("daqp", "osqp")
 
 ROBOT_PERIOD_S = 0.002  # UR e-Series: 500 Hz
-# 50 ms: N = 30 then spans 1.5 s, the settling scale of the paper's motions under the
-# UR5e bounds (a 1 rad move at 4 rad/s^2 takes about 1 s); see the README.
-DEFAULT_DT_S = 0.05
 DEFAULT_WATCHDOG_S = 0.1
 
 
@@ -21,7 +19,7 @@ DEFAULT_WATCHDOG_S = 0.1
 class LoopSettings:
     controller: str = "mpc"
     compensation: str = "paper"
-    horizon: int = 30
+    horizon: int = DEFAULT_HORIZON
     dt_s: float = DEFAULT_DT_S
     solver: str = "daqp"
     robot_period_s: float = ROBOT_PERIOD_S
