@@ -45,6 +45,7 @@ class Experiment:
     repeats: int = 1  # seeds per point (loss is random; delays alone are not)
     sim_only: bool = False
     lab_only: bool = False
+    profile: str | None = None  # base profile (a name in profiles/) when --profile gives none
 
 
 def _delays(forward_ms: float, backward_ms: float, **labels: Any) -> dict[str, Any]:
@@ -99,9 +100,14 @@ EXPERIMENTS: dict[str, Experiment] = {e.name: e for e in (
                                  "compensation": c}}
                      for c in ("none", "paper", "sequence") for d in _STEPS_MS),
                x_key="forward_delay_ms", series=("compensation",), controllers=("mpc",)),
+    # Queueing behind bursts makes the gaps between controls swing past the default
+    # 100 ms watchdog; with it the robot would mostly be stopping, which is not what the
+    # paper's figure compares. The watchdog is raised to 300 ms for this experiment only.
     Experiment("traffic", "Fig. 7c",
                "Background traffic on both sides: the delay comes from queueing (measured as RTT)",
-               "sine", None, "rss_rad2", ({"labels": {"traffic": "both-sides"}},), lab_only=True),
+               "sine", None, "rss_rad2",
+               ({"labels": {"traffic": "both-sides", "watchdog_ms": 300},
+                 "settings": {"watchdog_s": 0.3}},), profile="traffic-both-sides"),
 )}
 
 EMPTY_PROFILE = parse_profile({"description": "no impairment"}, "<built-in>", "none")
@@ -120,6 +126,10 @@ def cases(exp: Experiment, *, base_profile: Profile | None = None,
           compensation: str | None = None, horizon: int | None = None,
           seed: int = 0, repeats: int | None = None, duration_s: float | None = None) -> list[Case]:
     """Every run of an experiment. Explicit arguments narrow or override the grid."""
+    if base_profile is None and exp.profile:
+        from nmpc_testbed.profiles import load_profile
+
+        base_profile = load_profile(exp.profile)
     profile0 = base_profile or EMPTY_PROFILE
     base = base or LoopSettings()
     out: list[Case] = []
@@ -128,7 +138,8 @@ def cases(exp: Experiment, *, base_profile: Profile | None = None,
             profile = apply_overrides(profile0, point.get("set", {}))
             comp = point.get("compensation") or compensation or default_compensation(ctl)
             n = point.get("horizon") or horizon or base.horizon
-            settings = replace(base, controller=ctl, compensation=comp, horizon=n)
+            settings = replace(base, controller=ctl, compensation=comp, horizon=n,
+                               **point.get("settings", {}))
             labels = {"controller": ctl, "compensation": comp, "horizon": n, **point.get("labels", {})}
             for r in range(repeats or exp.repeats):
                 name = "-".join([ctl] + [f"{k}={v}" for k, v in point.get("labels", {}).items()

@@ -34,7 +34,7 @@ from nmpc_testbed.experiments.catalog import Case
 from nmpc_testbed.experiments.metrics import Trace, percentiles
 from nmpc_testbed.experiments.references import motion
 from nmpc_testbed.experiments.runfolder import RunFolder, read_csv
-from nmpc_testbed.experiments.runner import _headline, case_meta, score
+from nmpc_testbed.experiments.runner import _headline, case_meta, rtt_of, score
 from nmpc_testbed.nodes.process import CONTROL_PORT, PLANT_PORT, TAIL_S
 from nmpc_testbed.profiles import impairment_to_table
 
@@ -347,7 +347,8 @@ def _finish(folder: RunFolder, case: Case, t0_ns: int, status: str, error: str |
     except Exception as e:  # a figure is not worth losing the run for
         extra["plot_error"] = str(e)
     folder.finish(status, **({"error": error} if error else {}), **extra)
-    row.update(_headline(metrics), status=status,
+    clock = _node_counters(logs).get("controller", {}).get("clock")
+    row.update(_headline(metrics), **rtt_of(clock), status=status,
                loop_overhead_median_ms=loop.get("overhead_ms", {}).get("p50"),
                loop_overhead_p99_ms=loop.get("overhead_ms", {}).get("p99"))
     return row

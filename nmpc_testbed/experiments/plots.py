@@ -88,7 +88,8 @@ def plot_run(run_dir: Path, out: Path | None = None) -> Path:
 
 
 _METRIC_KEYS = {"ise_rad2", "rss_rad2", "phase_lag_s", "max_overshoot_pct", "stopped_fraction",
-                "u_rms_rad_s2", "status", "loop_overhead_median_ms", "loop_overhead_p99_ms", "error"}
+                "u_rms_rad_s2", "status", "loop_overhead_median_ms", "loop_overhead_p99_ms", "error",
+                "rtt_median_ms"}
 _UNITS = {"forward_delay_ms": "ms forward", "backward_delay_ms": "ms backward", "loss_pct": "% loss",
           "delay_ms": "ms"}
 

@@ -25,8 +25,9 @@ from nmpc_testbed.experiments.catalog import Case
 from nmpc_testbed.experiments.plots import plot_experiment
 from nmpc_testbed.experiments.sweep import read_summary, run_cases, write_summary
 
-SIM_PLAN = ("horizon", "multistep", "sine", "delay", "split", "loss", "delay-loss", "compensation")
-LAB_PLAN = SIM_PLAN + ("traffic",)
+SIM_PLAN = ("horizon", "multistep", "sine", "delay", "split", "loss", "delay-loss", "compensation",
+            "traffic")
+LAB_PLAN = SIM_PLAN
 
 # Lab grids: the points kept from each experiment's full grid, and shorter sines.
 LAB_KEEP: dict[str, Callable[[dict[str, Any]], bool]] = {
@@ -61,11 +62,6 @@ class Section:
 
 def plan_cases(name: str, mode: str, *, seed: int = 0) -> list[Case]:
     exp = catalog.experiment(name)
-    if name == "traffic":
-        from nmpc_testbed.profiles import load_profile
-
-        return catalog.cases(exp, base_profile=load_profile("traffic-both-sides"), seed=seed,
-                             duration_s=LAB_SINE_S)
     if mode == "sim":
         return catalog.cases(exp, seed=seed)
     keep = LAB_KEEP.get(name, lambda _lb: True)
@@ -101,7 +97,7 @@ def reproduce(mode: str, out: Path, *, jobs: int | None = None, lab: dict[str, A
                       settings_text=_settings_text(cases[0], mode, len(cases)))
         plot_experiment(folder)
         sec = Section(exp, folder, rows, seconds=time.monotonic() - t0)
-        if mode == "lab" and name != "traffic":
+        if mode == "lab":
             twins = run_cases(cases, folder / "sim-twin", mode="sim", jobs=jobs)
             write_summary(folder / "sim-twin", exp, twins, mode="sim",
                           settings_text=_settings_text(cases[0], "sim", len(cases)))
@@ -264,6 +260,16 @@ def evaluate(sections: list[Section], mode: str) -> list[Finding]:
                            "sequence mode removes, per forward delay (reported, not judged)",
                            None, "; ".join(parts) + "; removed: "
                            + ", ".join(f"{x:.0%}" for x in removed), mode))
+
+    if "traffic" in by:
+        rows = by["traffic"].rows
+        m = _mean(rows, "rss_rad2", controller="mpc")
+        p = _mean(rows, "rss_rad2", controller="pid")
+        rtt = _mean(rows, "rtt_median_ms")
+        out.append(Finding("MPC beats PID under background traffic on both sides (Fig. 7c)",
+                           "RSS(MPC) < RSS(PID); the delay, from queueing, measured as RTT",
+                           None if None in (m, p) else m < p,
+                           f"MPC {_fmt(m)} vs PID {_fmt(p)}; RTT median {_fmt(rtt)} ms", mode))
 
     if mode == "lab":
         ratios = []

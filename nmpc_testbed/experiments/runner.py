@@ -53,7 +53,7 @@ def run_case_sim(case: Case, out: Path | None, *, plot: bool = False) -> dict[st
         raise
     cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
     metrics = score(result.trace, ref, extra={"sim_cpu_s": cpu, "sim_wall_s": wall})
-    row = {"case": case.name, **case.labels, **_headline(metrics)}
+    row = {"case": case.name, **case.labels, **_headline(metrics), **rtt_of(result.clock)}
     if folder:
         folder.write_table("trace", result.trace.columns())
         folder.write_table("controller", result.controller_columns)
@@ -66,6 +66,13 @@ def run_case_sim(case: Case, out: Path | None, *, plot: bool = False) -> dict[st
             plot_run(folder.path)
         folder.finish("complete")
     return row
+
+
+def rtt_of(clock: dict | None) -> dict[str, Any]:
+    """The RTT the controller measured from its packets' stamps (the paper measures the
+    traffic scenario's delay as RTT)."""
+    rtt = (clock or {}).get("rtt_median_s")
+    return {"rtt_median_ms": None if rtt is None else rtt * 1e3}
 
 
 def _headline(m: Metrics) -> dict[str, Any]:

@@ -7,6 +7,12 @@ authentication (``wire``). What is modelled: the robot (the mock's joint physics
 500 Hz) and each direction of the network (``channel.Channel``: netem's semantics,
 the same class the lab's userspace engine uses).
 
+Background traffic (the profile's ``[[traffic]]``): each UDP generator's datagrams, on
+the schedule the lab's generators keep (``traffic_model``), are offered to the channel
+they cross (toward the plant host: forward; toward the controller host: backward), so
+they take their share of a rate-limited queue as in the lab; they are not delivered
+anywhere. TCP has no model here (its congestion control is the point): a clear error.
+
 Timeline: the loop runs from ``-warmup_s`` (robot at rest, reference at its start) so
 it is closed before the reference moves at t = 0; the trace covers [0, duration].
 Within a tick, every packet due by then is delivered first (in release order; the
@@ -64,6 +70,34 @@ def max_age_ns(profile: Profile) -> int:
     return round((max(worst(d) for d in steps) + 1.0) * 1e9)
 
 
+def background_packets(profile: Profile, start_ns: int, end_ns: int, *, controller: str = "ctl",
+                       plant: str = "plant", seed: int = 0) -> dict[str, list[tuple[int, int]]]:
+    """(send time, L2 bytes) of every background datagram, per channel, in time order."""
+    from nmpc_testbed.errors import ProfileError
+    from nmpc_testbed.traffic_model import generator_seed, send_offsets_s, udp_rate_pps
+
+    out: dict[str, list[tuple[int, int]]] = {"forward": [], "backward": []}
+    base = profile.seed if profile.seed is not None else seed
+    for i, tr in enumerate(profile.traffic):
+        if tr.kind == "tcp-bulk":
+            raise ProfileError(profile.source, f"traffic[{i}].kind", "tcp-bulk has no model in "
+                               "sim (its congestion control is what it measures): run it in the lab")
+        direction = {plant: "forward", controller: "backward"}.get(tr.destination)
+        if direction is None:
+            continue  # to a traffic host: it leaves by that host's port, not a shaped one
+        t0 = start_ns + round(tr.start_s * 1e9)
+        size = tr.size_bytes + L2_OVERHEAD_BYTES
+        for off in send_offsets_s(tr.kind, udp_rate_pps(tr), tr.on_s, tr.off_s,
+                                  generator_seed(base, i)):
+            t = t0 + round(off * 1e9)
+            if t > end_ns:
+                break
+            out[direction].append((t, size))
+    for packets in out.values():
+        packets.sort()
+    return out
+
+
 def _flip_bit(data: bytes, rng: random.Random) -> bytes:
     b = bytearray(data)
     i = rng.randrange(len(b) * 8)
@@ -100,9 +134,16 @@ def simulate(reference: Reference, profile: Profile, settings: LoopSettings, *,
     schedule = [(round(st.at_s * 1e9), st) for st in profile.schedule]
     in_flight: list[_InFlight] = []
     order = 0
+    background = background_packets(profile, t_start_ns, t_start_ns + n_ticks * tick_ns, seed=seed)
+    next_bg = {"forward": 0, "backward": 0}
 
     def send(direction: str, data: bytes, at_ns: int) -> None:
         nonlocal order
+        bg, i = background[direction], next_bg[direction]
+        while i < len(bg) and bg[i][0] <= at_ns:
+            channels[direction].offer(bg[i][0] / 1e9, bg[i][1])
+            i += 1
+        next_bg[direction] = i
         for d in channels[direction].offer(at_ns / 1e9, len(data) + L2_OVERHEAD_BYTES):
             payload = _flip_bit(data, rng) if d.corrupted else data
             order += 1

@@ -52,10 +52,15 @@ from pathlib import Path
 from typing import Any
 
 from nmpc_testbed.errors import LabError, ProfileError
-from nmpc_testbed.lab.trafficgen import send_offsets_s  # noqa: F401  (the schedules, public)
-from nmpc_testbed.profiles import Impairment, Profile, Traffic
+from nmpc_testbed.profiles import Impairment, Profile
+from nmpc_testbed.traffic_model import (  # noqa: F401  (public here too)
+    UDP_OVERHEAD_BYTES,
+    generator_seed,
+    send_offsets_s,
+    udp_rate_pps,
+    wire_bits,
+)
 
-UDP_OVERHEAD_BYTES = 14 + 20 + 8  # Ethernet (no FCS) + IPv4 + UDP
 TRAFFIC_DIR = "traffic"
 DEFAULT_LABEL = "testbed"  # the traffic `up --profile` starts; a run uses its own label
 PROCESSES_FILE = "processes.json"
@@ -119,18 +124,6 @@ class GeneratorSpec:
         return None if pps is None else pps * wire_bits(self.size_bytes) / 1e6
 
 
-def wire_bits(size_bytes: int) -> int:
-    """Bits of one UDP datagram of ``size_bytes`` payload on Ethernet (no FCS)."""
-    return 8 * (size_bytes + UDP_OVERHEAD_BYTES)
-
-
-def udp_rate_pps(tr: Traffic) -> float:
-    """Datagrams per second of a UDP entry, from rate_pps or rate_mbit (wire bits)."""
-    if tr.rate_pps is not None:
-        return tr.rate_pps
-    return tr.rate_bit_s / wire_bits(tr.size_bytes)
-
-
 def plan_traffic(profile: Profile, hosts: Mapping[str, HostPlace],
                  seed: int | None = None) -> list[GeneratorSpec]:
     """The profile's traffic, resolved against the testbed's hosts.
@@ -164,7 +157,7 @@ def plan_traffic(profile: Profile, hosts: Mapping[str, HostPlace],
             rate_pps=None if tr.kind == "tcp-bulk" else udp_rate_pps(tr),
             rate_bit_s=tr.rate_bit_s if tr.kind == "tcp-bulk" else None,
             on_s=tr.on_s, off_s=tr.off_s, dscp=tr.dscp, start_s=tr.start_s,
-            seed=(base * 1_000_003 + i) & 0xFFFFFFFF))
+            seed=generator_seed(base, i)))
     return specs
 
 

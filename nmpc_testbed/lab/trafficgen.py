@@ -25,20 +25,19 @@ import argparse
 import contextlib
 import ctypes
 import json
-import math
 import os
-import random
 import select
 import signal
 import socket
 import struct
 import sys
 import time
-from collections.abc import Iterator, Mapping
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 from nmpc_testbed.lab.probe import warm_up
+from nmpc_testbed.traffic_model import send_offsets_s
 
 KINDS = ("udp-cbr", "udp-poisson", "udp-onoff", "tcp-bulk")
 TCP_CHUNK_BYTES = 64 * 1024
@@ -60,35 +59,6 @@ _TCP_INFO = 11
 
 
 # --------------------------------------------------------------------------- schedules
-
-
-def send_offsets_s(kind: str, rate_pps: float, on_s: float | None = None,
-                   off_s: float | None = None, seed: int = 0) -> Iterator[float]:
-    """The send times of a UDP generator, in seconds after its start (endless)."""
-    interval = 1.0 / rate_pps
-    if kind == "udp-cbr":
-        n = 0
-        while True:
-            yield n * interval
-            n += 1
-    elif kind == "udp-poisson":
-        rng = random.Random(seed)
-        t = 0.0
-        while True:
-            yield t
-            t += rng.expovariate(rate_pps)
-    elif kind == "udp-onoff":
-        if on_s is None or off_s is None:
-            raise ValueError("udp-onoff needs on_s and off_s")
-        per_burst = max(1, math.ceil(on_s * rate_pps - 1e-9))
-        cycle = on_s + off_s
-        k = 0
-        while True:
-            for n in range(per_burst):
-                yield k * cycle + n * interval
-            k += 1
-    else:
-        raise ValueError(f"no UDP schedule for kind {kind!r}")
 
 
 # --------------------------------------------------------------------------- processes

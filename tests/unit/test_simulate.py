@@ -123,3 +123,19 @@ def test_catalog_case_names_are_unique_per_experiment():
     for exp in catalog.EXPERIMENTS.values():
         names = [c.name for c in catalog.cases(exp)]
         assert len(names) == len(set(names)), exp.name
+
+
+def test_background_traffic_queues_the_loop_behind_it():
+    from nmpc_testbed.errors import ProfileError
+    from nmpc_testbed.profiles import load_profile
+
+    p = load_profile("traffic-both-sides")
+    r = simulate(Sine(), p, LoopSettings(watchdog_s=0.3), duration_s=6)
+    ages = r.controller_columns["state_age_s"]
+    assert np.median(ages) > 0.02 and np.percentile(ages, 99) > 0.08  # waited behind bursts
+    assert r.counters["channel_forward"]["offered"] > 3000  # the bursts went through the queue
+    tcp = parse_profile({"traffic": [{"name": "bulk", "kind": "tcp-bulk", "from": "ctl", "to": "plant"}]},
+                        "tcp.toml")
+    with pytest.raises(ProfileError) as e:
+        simulate(Sine(), tcp, LoopSettings(), duration_s=1)
+    assert e.value.field == "traffic[0].kind"
