@@ -1,13 +1,16 @@
 #!/usr/bin/env bash
 # Run a command inside a User-Mode Linux guest whose kernel has sch_netem.
 #
-#   scripts/uml/run.sh [--mem SIZE] [--modules LIST] [--timeout S] -- COMMAND [ARG...]
+#   scripts/uml/run.sh [--mem SIZE] [--modules LIST] [--timeout S] [--kernel-arg ARG]...
+#                      -- COMMAND [ARG...]
 #
 # The guest boots Debian's user-mode-linux kernel with the host's / as its read-only
 # root (hostfs) and this checkout mounted read-write; guest-init.sh loads the modules
 # and runs COMMAND as root in the checkout. The guest prints to this terminal; its exit
 # status comes back through a file in the checkout, because UML itself always exits 0.
 # --timeout (default 1800 s) stops a guest that hangs; the run then fails.
+# --kernel-arg adds one argument to the guest's kernel command line (repeatable), e.g.
+# eth0=tuntap,TAPNAME for a NIC attached to a host TAP device (nmpc_testbed.lab.umlbox).
 # Needs: user-mode-linux and busybox-static (scripts/bootstrap.sh installs them).
 set -euo pipefail
 here=$(cd "$(dirname "$0")" && pwd)
@@ -17,18 +20,20 @@ mem=1024M
 timeout_s=1800
 # Leaves first is fine: guest-init.sh pulls in what each one depends on.
 modules=sch_netem,veth,bridge,ifb,sch_ingress,cls_matchall,cls_u32,act_mirred,sch_tbf
+extra=()
 while [ $# -gt 0 ]; do
     case "$1" in
         --mem) mem=$2; shift 2 ;;
         --modules) modules=$2; shift 2 ;;
         --timeout) timeout_s=$2; shift 2 ;;
+        --kernel-arg) extra+=("$2"); shift 2 ;;
         --) shift; break ;;
-        -h|--help) sed -n '2,11p' "$0"; exit 0 ;;
+        -h|--help) sed -n '2,14p' "$0"; exit 0 ;;
         *) break ;;
     esac
 done
 if [ $# -eq 0 ]; then
-    echo "usage: $0 [--mem SIZE] [--modules LIST] [--timeout S] -- COMMAND [ARG...]" >&2
+    echo "usage: $0 [--mem SIZE] [--modules LIST] [--timeout S] [--kernel-arg ARG]... -- COMMAND [ARG...]" >&2
     exit 2
 fi
 kernel=$(command -v linux.uml || command -v linux || true)
@@ -62,7 +67,7 @@ status=0
 LD_PRELOAD="$shim" timeout --kill-after=10 "$timeout_s" "$kernel" mem="$mem" root=/dev/root rootfstype=hostfs rootflags=/ ro \
     init="$here/guest-init.sh" con=null con0=fd:0,fd:1 quiet \
     nmpc_checkout="$checkout" nmpc_rc="$rc_file" nmpc_modules="$modules" nmpc_job="$job" \
-    </dev/null || status=$?
+    ${extra[@]+"${extra[@]}"} </dev/null || status=$?
 if [ "$status" = 124 ] || [ "$status" = 137 ]; then
     echo "uml: the guest did not finish within $timeout_s s; stopped" >&2
     exit 125
