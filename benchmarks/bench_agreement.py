@@ -1,0 +1,63 @@
+"""Sim and lab agree: the same cases in the lab (mock robot, this host's engine) and in
+sim, RSS side by side (issue 4: within 15 % for MPC and for PID, under 100/100 ms and under
+a 50/250 ms split).
+
+Needs root (the lab part). The lab's engine is whatever ``auto`` picks here (userspace on
+this kernel; netem where sch_netem exists). Each lab run is a full ``run_case_lab``: mock
+UR through ur-rtde, both nodes in their namespaces, the bridge impaired as the profile says.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+from benchmarks.goals import Goal
+from nmpc_testbed.experiments import catalog
+from nmpc_testbed.experiments.lab import LabOptions, run_case_lab
+from nmpc_testbed.experiments.runner import run_case_sim
+from nmpc_testbed.profiles import load_profile, load_topology
+
+CASES = [("paper-100-100", "100/100 ms"), ("split-f050-b250", "50/250 ms")]
+TOLERANCE = 0.15
+TESTBED = "nbagr"
+
+
+def main() -> list[Goal]:
+    if os.geteuid() != 0:
+        print("needs root for the lab runs: skipped")
+        return []
+    from nmpc_testbed.lab import topology
+
+    print(f"load average at start: {os.getloadavg()[0]:.2f}")
+    exp = catalog.experiment("sine")
+    goals: list[Goal] = []
+    out = Path(tempfile.mkdtemp(prefix="bench-agreement-"))
+    topology.build(load_topology("two-host"), load_profile("none"), TESTBED, "auto")
+    try:
+        engine = topology.load_state(TESTBED).engine
+        print(f"lab engine: {engine}")
+        for profile_name, label in CASES:
+            profile = load_profile(profile_name)
+            for case in catalog.cases(exp, base_profile=profile, duration_s=30.0,
+                                      controllers=("mpc", "pid")):
+                # The sine experiment's own grid is 100/100 ms; put this profile back on.
+                case = type(case)(**{**case.__dict__, "profile": profile})
+                lab = run_case_lab(case, out / f"lab-{profile_name}-{case.name}",
+                                   LabOptions(testbed=TESTBED))
+                sim = run_case_sim(case, None)
+                ratio = lab["rss_rad2"] / sim["rss_rad2"] if lab.get("rss_rad2") else float("nan")
+                ctl = case.settings.controller.upper()
+                print(f"{ctl} {label}: lab RSS {lab.get('rss_rad2', float('nan')):.4g} "
+                      f"(status {lab.get('status')}, stopped {lab.get('stopped_fraction', 0):.1%}, "
+                      f"loop overhead median {lab.get('loop_overhead_median_ms')} ms), "
+                      f"sim RSS {sim['rss_rad2']:.4g}, lab/sim {ratio:.3f}")
+                goals.append(Goal(f"agreement: {ctl} {label}, |lab/sim - 1|", abs(ratio - 1), "<=",
+                                  TOLERANCE))
+    finally:
+        topology.teardown(TESTBED)
+        shutil.rmtree(out, ignore_errors=True)
+    print(f"load average at end: {os.getloadavg()[0]:.2f}")
+    return goals
