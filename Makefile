@@ -10,10 +10,14 @@ OUT ?= runs/demo
 setup:
 	@bash scripts/bootstrap.sh
 
+# The main job: MPC vs PID across a real impaired bridge (the paper's 100/100 ms) on the
+# mock UR5e, then the same in simulation beside it. The lab part needs root.
 demo: setup
-	$(NT) sim sine --controller mpc --out $(OUT)/sim-mpc
-	$(NT) sim sine --controller pid --out $(OUT)/sim-pid
-	$(NT) report $(OUT)/sim-mpc $(OUT)/sim-pid
+	@[ "$$(id -u)" = 0 ] || { echo "make demo: the lab run needs root (namespaces, bridge); \
+	  without it: $(NT) sim sine -c mpc -c pid -p paper-100-100"; exit 1; }
+	$(NT) run sine --controller mpc --controller pid --profile paper-100-100 --out $(OUT)/lab
+	$(NT) sim sine --controller mpc --controller pid --profile paper-100-100 --out $(OUT)/sim
+	$(NT) report $(OUT)/lab $(OUT)/sim
 
 test: setup lint
 	$(PY) -m pytest -q tests

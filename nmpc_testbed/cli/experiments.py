@@ -59,7 +59,7 @@ def _finish(exp, cases, rows, out: Path, mode: str, as_json: bool) -> None:
     if single:
         figure = out / "response.png"
     else:
-        write_summary(out, exp, rows, mode=mode, settings_text=_settings_text(cases))
+        write_summary(out, exp, rows, mode=mode, settings_text=f"{mode}: {_settings_text(cases)}")
         figure = plot_experiment(out)
     if as_json:
         print_json({"out": str(out), "figure": str(figure), "rows": rows})
@@ -213,11 +213,12 @@ def sweep(
                     "resumed": resumed, "ran": len(rows) - resumed})
     else:
         from rich.console import Console
+        from rich.markup import escape
         from rich.table import Table
 
         t = Table(title=f"sweep {experiment} ({mode}): mean over seeds, 95 % CI")
         for k in keys + ["n", "ISE [rad²]", "RSS [rad²]", "RSS 95 % CI"]:
-            t.add_column(k)
+            t.add_column(escape(k))
         for a in agg:
             t.add_row(*[str(a.get(k)) for k in keys], str(a["n"]), f"{a.get('ise_rad2_mean', float('nan')):.4g}",
                       f"{a.get('rss_rad2_mean', float('nan')):.4g}",
@@ -277,30 +278,55 @@ def _settings_text(cases) -> str:
     return f"dt = {s.dt_s * 1e3:g} ms, watchdog {s.watchdog_s * 1e3:g} ms, solver {s.solver}, {cases[0].duration_s:g} s"
 
 
+_SHORT = {"forward_delay_ms": "fwd [ms]", "backward_delay_ms": "bwd [ms]", "delay_ms": "delay [ms]",
+          "loss_pct": "loss [%]", "loss_direction": "loss in", "channel": "channel", "horizon": "N",
+          "watchdog_ms": "watchdog [ms]", "traffic": "traffic"}
+_METRIC_COLUMNS = (("ise_rad2", "ISE [rad²]", "{:.4g}"), ("rss_rad2", "RSS [rad²]", "{:.4g}"),
+                   ("phase_lag_s", "lag [ms]", "ms"), ("max_overshoot_pct", "overshoot [%]", "{:.1f}"),
+                   ("u_rms_rad_s2", "u rms", "{:.2f}"), ("stopped_fraction", "stopped", "{:.1%}"),
+                   ("rtt_median_ms", "RTT [ms]", "{:.1f}"),
+                   ("loop_overhead_median_ms", "loop p50 [ms]", "{:.2f}"),
+                   ("loop_overhead_p99_ms", "loop p99 [ms]", "{:.2f}"))
+
+
 def print_rows(rows: list[dict], metric: str, title: str) -> None:
+    """One compact table: what tells the runs apart, then their scores."""
     from rich.console import Console
+    from rich.markup import escape
     from rich.table import Table
 
     if not rows:
         return
-    skip = {"case", "seed"}
-    keys = [k for k in rows[0] if k not in skip and k not in ("ise_rad2", "rss_rad2", "phase_lag_s",
-                                                            "max_overshoot_pct", "stopped_fraction")]
+    varying = [k for k in _SHORT if len({str(r.get(k)) for r in rows}) > 1
+               or (k in rows[0] and len(rows) == 1 and k in ("forward_delay_ms", "backward_delay_ms"))]
+    metrics = [m for m in _METRIC_COLUMNS if any(r.get(m[0]) is not None for r in rows)]
     table = Table(title=title)
-    for k in keys:
-        table.add_column(k)
-    for k, head in (("ise_rad2", "ISE [rad²]"), ("rss_rad2", "RSS [rad²]"),
-                    ("phase_lag_s", "lag [ms]"), ("max_overshoot_pct", "overshoot [%]"),
-                    ("stopped_fraction", "stopped")):
-        table.add_column(head, justify="right", style="bold" if k == metric else None)
+    if any("mode" in r for r in rows):
+        table.add_column("mode")
+    table.add_column("controller")
+    for k in varying:
+        table.add_column(escape(_SHORT[k]), justify="right")
+    for key, head, _ in metrics:
+        table.add_column(escape(head), justify="right", style="bold" if key == metric else None)
     for r in rows:
-        lag = r.get("phase_lag_s")
-        ov = r.get("max_overshoot_pct")
-        table.add_row(*[str(r.get(k)) for k in keys],
-                      f"{r['ise_rad2']:.4g}", f"{r['rss_rad2']:.4g}",
-                      "" if lag is None else f"{lag * 1e3:.0f}",
-                      "" if ov is None else f"{ov:.1f}", f"{r.get('stopped_fraction', 0):.1%}")
-    Console().print(table)
+        cells = [r["mode"]] if any("mode" in x for x in rows) else []
+        cells.append(f"{str(r.get('controller', '?')).upper()} {r.get('compensation', '')}".strip())
+        cells += ["" if r.get(k) is None else str(r.get(k)) for k in varying]
+        for key, _, fmt in metrics:
+            v = r.get(key)
+            if v is None:
+                cells.append("")
+            elif fmt == "ms":
+                cells.append(f"{v * 1e3:.0f}")
+            else:
+                cells.append(fmt.format(v))
+        if r.get("status") not in (None, "complete"):
+            cells[0] += f" ({r['status']})"
+        table.add_row(*cells)
+    console = Console()
+    if not console.is_terminal:
+        console = Console(width=140)
+    console.print(table)
 
 
 def report(
@@ -320,7 +346,7 @@ def report(
     for f in folders:
         if (f / "summary.json").exists():
             summary = json.loads((f / "summary.json").read_text())
-            rows += summary["rows"]
+            rows += [{"mode": summary.get("mode"), **r} for r in summary["rows"]]
             metric = summary["experiment"]["metric"]
             figures.append(plot_experiment(f))
         elif (f / "meta.json").exists():
@@ -329,6 +355,7 @@ def report(
                 m = json.loads((f / "metrics.json").read_text())
             except FileNotFoundError:
                 raise RunError(f"{f}: no metrics.json (status {meta.get('status')!r})") from None
+            loop = m.get("extra", {}).get("loop", {}).get("overhead_ms", {})
             rows.append({"case": meta.get("case"), "run": str(f), "mode": meta.get("mode"),
                          "status": meta.get("status"), **{k: v for k, v in meta.get("labels", {}).items()
                                                          if k != "seed"},
@@ -336,7 +363,9 @@ def report(
                          "phase_lag_s": m.get("phase_lag_s"),
                          "max_overshoot_pct": max((s["overshoot_pct"] for s in m.get("steps", [])),
                                                   default=None),
-                         "stopped_fraction": m.get("stopped_fraction", 0.0)})
+                         "u_rms_rad_s2": m.get("u_rms_rad_s2"),
+                         "stopped_fraction": m.get("stopped_fraction", 0.0),
+                         "loop_overhead_median_ms": loop.get("p50"), "loop_overhead_p99_ms": loop.get("p99")})
             figures.append(plot_run(f))
         else:
             raise RunError(f"{f}: neither a run folder (meta.json) nor an experiment folder (summary.json)")
