@@ -5,7 +5,7 @@ PY := $(VENV)/bin/python
 NT := $(VENV)/bin/nmpc-testbed
 OUT ?= runs/demo
 
-.PHONY: setup demo test test-unit test-lab test-uml bench fuzz soak lint clean
+.PHONY: setup demo test test-unit test-lab test-uml test-umlbox bench fuzz soak lint clean
 
 setup:
 	@bash scripts/bootstrap.sh
@@ -20,8 +20,15 @@ demo: setup
 	$(NT) report $(OUT)/lab $(OUT)/sim
 
 test: setup lint
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q tests --ignore=tests/lab/test_umlbox.py
+	$(MAKE) test-umlbox
 	$(MAKE) test-uml
+
+# The closed loop on the mock with every process on this host at full speed and every
+# packet through a UML guest's bridge and real netem (nmpc_testbed.lab.umlbox: the guest
+# as the paper's bridging box). One guest boot for the runs; about a minute.
+test-umlbox: setup
+	$(PY) -m pytest -q -p no:cacheprovider tests/lab/test_umlbox.py
 
 # The lab tests again inside a User-Mode Linux guest, whose kernel has sch_netem (this
 # host's has none): the netem engine only (the userspace engine ran on the host above).
