@@ -9,8 +9,9 @@ Every robot tick the caller asks ``command(now)`` what to apply:
 - ``sequence``: the element of the newest sequence that matches the current time, so a
   late or lost packet is bridged by the one before it, up to the sequence's end (after
   it, zero acceleration: the robot holds its velocity until the watchdog stops it);
-- the watchdog: no valid control for ``watchdog_s`` (or none yet) -> stop the robot,
-  and resume as soon as a valid control arrives.
+- the watchdog: no valid control for ``watchdog_s`` (or none yet) -> stop the robot
+  (the stop is in force by then: the last tick before the deadline gives it), and
+  resume as soon as a valid control arrives.
 """
 
 from __future__ import annotations
@@ -45,7 +46,10 @@ class PlantCore:
         self.encoder = encoder
         self.decoder = decoder
         self.buffer = LatestBuffer() if settings.compensation == "none" else NewestBuffer()
-        self._watchdog_ns = round(settings.watchdog_s * 1e9)
+        # The command of a tick acts until the next tick: a tick later than watchdog -
+        # period after the last valid control stops the robot, so the stop is in force
+        # by the watchdog time (stopping at the first tick past it is up to a period late).
+        self._expire_ns = round(settings.watchdog_s * 1e9) - round(settings.robot_period_s * 1e9)
         self.last_valid_ns: int | None = None
         self.echo_send_ns = 0
         self.echo_recv_ns = 0
@@ -70,14 +74,14 @@ class PlantCore:
 
     def command(self, now_ns: int) -> Command:
         pkt = self.buffer.newest
-        if pkt is None or self.last_valid_ns is None or now_ns - self.last_valid_ns > self._watchdog_ns:
+        if pkt is None or self.last_valid_ns is None or now_ns - self.last_valid_ns > self._expire_ns:
             if not self.stopped and pkt is not None:
                 self.watchdog_trips += 1
             self.stopped = True
             self._holds_until = None
             return Command(_ZERO, True, 0)
         self.stopped = False
-        self._holds_until = self.last_valid_ns + self._watchdog_ns + 1
+        self._holds_until = self.last_valid_ns + self._expire_ns + 1
         if self.settings.compensation == "sequence":
             u, index, valid = select_input(pkt.u, pkt.start_time_ns / 1e9, pkt.step_ns / 1e9, now_ns / 1e9)
             if not valid:
