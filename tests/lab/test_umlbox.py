@@ -147,6 +147,22 @@ def test_each_direction_gets_its_own_netem(box):
         assert probe.median_delay_s() < asked_s + SLACK_MS / 1e3
 
 
+def test_a_schedule_step_reaches_the_guests_kernel(box):
+    step = parse_profile({"forward": {"delay_ms": 70, "loss_pct": 2},
+                          "backward": {"delay_ms": 20}}, "<step>", "step")
+    before = box.profile
+    try:
+        got = box.apply(step.forward, step.backward, source="<step>")
+        # Read back from the guest's qdiscs, in the profile's file form.
+        assert got["forward"]["delay_ms"] == 70.0
+        assert got["forward"]["loss_pct"] == pytest.approx(2.0, abs=1e-6)  # netem: 32-bit
+        assert got["backward"]["delay_ms"] == 20.0 and "loss_pct" not in got["backward"]
+        assert box.status()["in_force"] == got
+    finally:
+        box.shape(before)
+    assert box.status()["in_force"]["forward"] == {"delay_ms": 100.0, "limit_packets": 3000}
+
+
 def test_a_killed_runner_leaves_nothing(tmp_path):
     """The process that made the box is SIGKILLed: its guest notices the heartbeat stop
     and powers off by itself; ``teardown_box`` removes what the state file records."""

@@ -1,0 +1,150 @@
+"""Loop overhead of a lab run: state sample -> control applied, minus the two configured delays.
+
+For every control the plant node applied, overhead = (when it was applied) - (sample
+time of the state it was computed from) - (forward delay + backward delay asked), all
+on this host's one clock (``experiments.lab.loop_report`` computes the same per run).
+Two engines, each closing the real loop on the mock (ur-rtde, plant node, controller
+node) under the paper's 100/100 ms profile, MPC and PID, one sine run each:
+
+- userspace: the two-host testbed on this host, the NFQUEUE engine;
+- netem in the UML box: every process on this host, every packet through a UML
+  guest's bridge and netem (``nmpc_testbed.lab.umlbox``).
+
+Goals (issue 4), per engine over both runs' controls: median <= 1 ms, p99 <= 3 ms.
+Printed too: where the time goes, from the nodes' stamps (backward: the plant's sample
+-> send and the network beyond its 100 ms; controller: state received -> control sent;
+forward: the network beyond its 100 ms and the plant's apply), and how busy the
+machine was (a bare SCHED_FIFO sleeper's lateness, the hypervisor's steal).
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.goals import Goal
+
+DURATION_S = 20.0
+MEDIAN_GOAL_MS = 1.0
+P99_GOAL_MS = 3.0
+
+
+def _cases():
+    from nmpc_testbed.experiments import catalog
+    from nmpc_testbed.profiles import load_profile
+
+    return catalog.cases(catalog.experiment("sine"), base_profile=load_profile("paper-100-100"),
+                         controllers=("mpc", "pid"), duration_s=DURATION_S)
+
+
+def _parts(folder: Path, configured_s: float) -> dict[str, np.ndarray]:
+    """Per applied control [ms]: overhead, and its backward / controller / forward parts."""
+    from nmpc_testbed.experiments.runfolder import read_csv
+
+    applied = read_csv(folder / "logs" / "plant-applied.csv")
+    ctl = read_csv(folder / "logs" / "controller.csv")
+    step = {int(s): i for i, s in enumerate(ctl["sample_time_ns"])}
+    rows = [(int(t), int(sent), int(based), step[int(based)])
+            for t, sent, based in zip(applied["t_ns"], applied["send_time_ns"],
+                                      applied["based_on_ns"], strict=True) if int(based) in step]
+    t = np.array([r[0] for r in rows], dtype=np.int64)
+    sent = np.array([r[1] for r in rows], dtype=np.int64)
+    based = np.array([r[2] for r in rows], dtype=np.int64)
+    i = np.array([r[3] for r in rows], dtype=np.int64)
+    recv, out = ctl["t_recv_ns"][i].astype(np.int64), ctl["t_send_ns"][i].astype(np.int64)
+    half_ms = configured_s / 2 * 1e3
+    return {"overhead": (t - based) / 1e6 - configured_s * 1e3,
+            "backward": (recv - based) / 1e6 - half_ms,
+            "controller": (out - recv) / 1e6,
+            "forward": (t - sent) / 1e6 - half_ms}
+
+
+def _show(label: str, parts: dict[str, np.ndarray]) -> None:
+    def pct(x: np.ndarray) -> str:
+        p50, p90, p99 = np.percentile(x, (50, 90, 99))
+        return f"{p50:5.2f} {p90:5.2f} {p99:5.2f}"
+
+    print(f"  {label:<24} n {parts['overhead'].size:4d}  overhead {pct(parts['overhead'])}  "
+          f"| backward {pct(parts['backward'])}  controller {pct(parts['controller'])}  "
+          f"forward {pct(parts['forward'])}   (ms: median p90 p99)")
+
+
+def _engine_goals(engine: str, pooled: np.ndarray) -> list[Goal]:
+    return [Goal(f"loop overhead median, {engine}", float(np.median(pooled)), "<=",
+                 MEDIAN_GOAL_MS, "ms"),
+            Goal(f"loop overhead p99, {engine}", float(np.percentile(pooled, 99)), "<=",
+                 P99_GOAL_MS, "ms")]
+
+
+def run_userspace(out: Path) -> list[dict[str, np.ndarray]]:
+    from nmpc_testbed.experiments.lab import LabOptions, run_case_lab
+    from nmpc_testbed.lab import topology
+    from nmpc_testbed.profiles import load_topology
+
+    cases = _cases()
+    name = "bloop"
+    results = []
+    with topology.testbed(load_topology("two-host"), cases[0].profile, name, "userspace"):
+        for case in cases:
+            row = run_case_lab(case, out / f"userspace-{case.name}", LabOptions(testbed=name))
+            if row["status"] != "complete":
+                raise RuntimeError(f"userspace run {case.name}: {row.get('error')}")
+            configured = case.profile.forward.delay_s + case.profile.backward.delay_s
+            results.append(_parts(out / f"userspace-{case.name}", configured))
+            _show(f"userspace {case.settings.controller}", results[-1])
+    return results
+
+
+def run_box(out: Path) -> list[dict[str, np.ndarray]]:
+    from nmpc_testbed.lab.umlbox import UmlBox, run_case_box
+
+    cases = _cases()
+    results = []
+    with UmlBox("bloopx", cases[0].profile) as box:
+        print(f"  box: {box.hosts.engine_note}; {'; '.join(box.realtime_notes)}")
+        for case in cases:
+            row = run_case_box(case, out / f"box-{case.name}", box)
+            if row["status"] != "complete":
+                raise RuntimeError(f"UML box run {case.name}: {row.get('error')}")
+            configured = case.profile.forward.delay_s + case.profile.backward.delay_s
+            results.append(_parts(out / f"box-{case.name}", configured))
+            _show(f"netem (UML box) {case.settings.controller}", results[-1])
+    return results
+
+
+def main() -> list[Goal]:
+    from benchmarks.bench_userspace import cpu_steal_ticks, machine_late_fraction
+    from nmpc_testbed.lab.umlbox import available
+
+    print(f"sine, 100/100 ms, {DURATION_S:g} s per run, MPC then PID; load average "
+          f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; a bare SCHED_FIFO sleeper is "
+          f"late (> 0.5 ms) on {100 * machine_late_fraction():.1f} % of its wake-ups")
+    steal0 = cpu_steal_ticks()
+    out = Path(tempfile.mkdtemp(prefix="nmpc-bench-loop-"))
+    goals: list[Goal] = []
+    try:
+        runs = run_userspace(out)
+        goals += _engine_goals("userspace", np.concatenate([r["overhead"] for r in runs]))
+        ok, why = available()
+        if ok:
+            runs = run_box(out)
+            goals += _engine_goals("netem (UML box)",
+                                   np.concatenate([r["overhead"] for r in runs]))
+        else:
+            print(f"  netem (UML box): not run here: {why}")
+    finally:
+        shutil.rmtree(out, ignore_errors=True)
+    steal1 = cpu_steal_ticks()
+    print(f"machine: load average {os.getloadavg()[0]:.2f} at the end; the hypervisor took "
+          f"{100 * (steal1[0] - steal0[0]) / max(1, steal1[1] - steal0[1]):.1f} % of CPU time "
+          f"(steal); the bare sleeper is now late on {100 * machine_late_fraction():.1f} %")
+    return goals
+
+
+if __name__ == "__main__":
+    for g in main():
+        print(f"{'met ' if g.met else 'MISS'}  {g.name}  {g.measured_text}  goal {g.goal_text}")
