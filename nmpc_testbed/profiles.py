@@ -14,6 +14,7 @@ shows can be fed to ``up --profile`` again.
 from __future__ import annotations
 
 import ipaddress
+import json
 import math
 import re
 import tomllib
@@ -632,9 +633,13 @@ def dumps_toml(table: Mapping[str, Any]) -> str:
         if isinstance(v, int):
             return str(v)
         if isinstance(v, float):
-            return repr(v) if math.isfinite(v) else "nan"
+            if math.isnan(v):
+                return "nan"
+            return repr(v) if math.isfinite(v) else ("inf" if v > 0 else "-inf")
         if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+            # A TOML basic string: JSON's escapes (quote, backslash, \n, \t, \uXXXX for
+            # control characters) are all TOML's too; DEL is the one TOML adds.
+            return json.dumps(v, ensure_ascii=False).replace("\x7f", "\\u007f")
         if isinstance(v, Mapping):
             return "{ " + ", ".join(f"{k} = {value(x)}" for k, x in v.items()) + " }"
         if isinstance(v, list | tuple):
