@@ -283,30 +283,46 @@ def teardown_box(name: str, state_dir: Path = STATE_DIR) -> BoxTeardown:
             if d.exists():
                 shutil.rmtree(d, ignore_errors=True)
                 removed.append(f"folder {d}")
+            with contextlib.suppress(OSError):  # the last box's: build/umlbox goes too
+                d.parent.rmdir()
     path.unlink(missing_ok=True)
     return BoxTeardown(name, tuple(removed), tuple(notes))
 
 
 def _kill_guest(name: str, obj: Mapping[str, Any]) -> bool:
-    """SIGKILL the runner (run.sh, timeout) and every process of the guest."""
-    pids = []
-    for key in ("runner", "kernel"):
-        pid, start = obj.get(f"{key}_pid"), obj.get(f"{key}_start")
-        if pid and _proc_start(pid) == start:
-            pids.append(pid)
+    """SIGKILL every process of the guest, then the runner (run.sh) if it lingers.
+
+    The guest first: run.sh then sees its kernel die, says so and removes its status
+    file on the way out; killed first, it could not.
+    """
     runner = obj.get("runner_pid")
-    if runner and _proc_start(runner) == obj.get("runner_start"):
-        pids += _descendants(runner)
-    pids += guest_pids(name)
-    pids = sorted(p for p in set(pids) if not _is_zombie(p))
-    for pid in pids:
+    if not (runner and _proc_start(runner) == obj.get("runner_start")):
+        runner = None
+    guest = list(guest_pids(name))
+    kernel = obj.get("kernel_pid")
+    if kernel and _proc_start(kernel) == obj.get("kernel_start"):
+        guest += [kernel, *_descendants(kernel)]
+    if runner:
+        guest += _descendants(runner)
+    guest = sorted(p for p in set(guest) if p != runner and not _is_zombie(p))
+    for pid in guest:
         with contextlib.suppress(ProcessLookupError):
             os.kill(pid, signal.SIGKILL)
-    deadline = time.monotonic() + 5.0
-    while time.monotonic() < deadline and any(_proc_start(p) is not None and
-                                              not _is_zombie(p) for p in pids):
+    _wait_gone(guest, 5.0)
+    if runner and not _wait_gone([runner], 5.0):
+        with contextlib.suppress(ProcessLookupError):
+            os.kill(runner, signal.SIGKILL)
+        _wait_gone([runner], 5.0)
+    return bool(guest)
+
+
+def _wait_gone(pids: list[int], timeout_s: float) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while any(_proc_start(p) is not None and not _is_zombie(p) for p in pids):
+        if time.monotonic() > deadline:
+            return False
         time.sleep(0.02)
-    return bool(pids)
+    return True
 
 
 def _is_zombie(pid: int) -> bool:
@@ -424,6 +440,10 @@ class UmlBox:
             self._start()
         except BaseException:
             self._stop_beating()
+            if self._runner is not None and (self.dir / "ready.json").exists():
+                # The guest said why it failed and is powering off by itself.
+                with contextlib.suppress(subprocess.TimeoutExpired):
+                    self._runner.wait(STOP_TIMEOUT_S)
             teardown_box(self.name, self.state_dir)
             if self._runner is not None:
                 self._runner.wait()
