@@ -332,6 +332,28 @@ def _is_zombie(pid: int) -> bool:
         return True
 
 
+def _uml_kernel(runner: int) -> int | None:
+    """The UML kernel's main process under ``runner`` (UML forks its helpers from it)."""
+    binary = shutil.which("linux.uml") or shutil.which("linux")
+    if binary is None:
+        return None
+    real = os.path.realpath(binary)
+    found = []
+    for pid in _descendants(runner):
+        with contextlib.suppress(OSError):
+            if os.path.realpath(f"/proc/{pid}/exe") == real:
+                found.append(pid)
+    mains = [p for p in found if _parent(p) not in found]
+    return mains[0] if len(mains) == 1 else None
+
+
+def _parent(pid: int) -> int | None:
+    try:
+        return int(Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[1])
+    except (OSError, ValueError, IndexError):
+        return None
+
+
 def _descendants(pid: int) -> list[int]:
     out, todo = [], [pid]
     while todo:
@@ -499,10 +521,9 @@ class UmlBox:
         ready = self.dir / "ready.json"
         while not ready.exists():
             if "kernel_pid" not in guest:
-                kernel = [p for p in _descendants(self._runner.pid)
-                          if box_token(self.name) in _proc_args(p)]
+                kernel = _uml_kernel(self._runner.pid)
                 if kernel:
-                    guest.update(kernel_pid=min(kernel), kernel_start=_proc_start(min(kernel)))
+                    guest.update(kernel_pid=kernel, kernel_start=_proc_start(kernel))
                     self._state.save()
             if self._runner.poll() is not None:
                 raise LabError(f"UML box {self.name!r}: the guest exited while starting "
