@@ -13,8 +13,10 @@ node) under the paper's 100/100 ms profile, MPC and PID, one sine run each:
 Goals (issue 4), per engine over both runs' controls: median <= 1 ms, p99 <= 3 ms.
 Printed too: where the time goes, from the nodes' stamps (backward: the plant's sample
 -> send and the network beyond its 100 ms; controller: state received -> control sent;
-forward: the network beyond its 100 ms and the plant's apply), and how busy the
-machine was (a bare SCHED_FIFO sleeper's lateness, the hypervisor's steal).
+forward: the network beyond its 100 ms and the plant's apply), the engine alone (bare
+UDP probes at the loop's 20 packets/s each way, ``bench_userspace.probe``, with no loop
+running), and how busy the machine was (a bare SCHED_FIFO sleeper's lateness, the
+hypervisor's steal).
 """
 
 from __future__ import annotations
@@ -31,6 +33,8 @@ from benchmarks.goals import Goal
 DURATION_S = 20.0
 MEDIAN_GOAL_MS = 1.0
 P99_GOAL_MS = 3.0
+PROBE_PPS = 20.0
+PROBE_COUNT = 200
 
 
 def _cases():
@@ -73,6 +77,16 @@ def _show(label: str, parts: dict[str, np.ndarray]) -> None:
           f"forward {pct(parts['forward'])}   (ms: median p90 p99)")
 
 
+def _probe_alone(label: str, hosts, delays_s: dict[str, float]) -> None:
+    from benchmarks.bench_userspace import probe
+
+    run = probe(hosts, PROBE_PPS, PROBE_COUNT, delays_s)
+    for d, r in run.results.items():
+        e = np.array(r.error_ms)
+        print(f"  {label:<24} engine alone, {d:<8} delay error median {np.median(e):+.3f} "
+              f"p99 {np.percentile(e, 99):+.3f} max {e.max():+.3f} ms ({e.size} probes)")
+
+
 def _engine_goals(engine: str, pooled: np.ndarray) -> list[Goal]:
     return [Goal(f"loop overhead median, {engine}", float(np.median(pooled)), "<=",
                  MEDIAN_GOAL_MS, "ms"),
@@ -88,7 +102,10 @@ def run_userspace(out: Path) -> list[dict[str, np.ndarray]]:
     cases = _cases()
     name = "bloop"
     results = []
-    with topology.testbed(load_topology("two-host"), cases[0].profile, name, "userspace"):
+    delays = {"forward": cases[0].profile.forward.delay_s,
+              "backward": cases[0].profile.backward.delay_s}
+    with topology.testbed(load_topology("two-host"), cases[0].profile, name, "userspace") as tb:
+        _probe_alone("userspace", tb, delays)
         for case in cases:
             row = run_case_lab(case, out / f"userspace-{case.name}", LabOptions(testbed=name))
             if row["status"] != "complete":
@@ -106,6 +123,8 @@ def run_box(out: Path) -> list[dict[str, np.ndarray]]:
     results = []
     with UmlBox("bloopx", cases[0].profile) as box:
         print(f"  box: {box.hosts.engine_note}; {'; '.join(box.realtime_notes)}")
+        _probe_alone("netem (UML box)", box.hosts, {"forward": cases[0].profile.forward.delay_s,
+                                                    "backward": cases[0].profile.backward.delay_s})
         for case in cases:
             row = run_case_box(case, out / f"box-{case.name}", box)
             if row["status"] != "complete":
