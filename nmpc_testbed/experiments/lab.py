@@ -102,8 +102,10 @@ class LabLoop:
         folder.mkdir(parents=True, exist_ok=True)
         self.starts[name] = self.starts.get(name, 0) + 1
         with open(folder / f"{name}.out", "wb") as f:  # the child keeps its own descriptor
+            # SIGTERM if the runner dies (even by SIGKILL): nothing it started runs on.
             p = run_in_netns(host.netns, [sys.executable, "-m", "nmpc_testbed", *argv],
-                             stdout=f, stderr=subprocess.STDOUT, start_new_session=True)
+                             stdout=f, stderr=subprocess.STDOUT, start_new_session=True,
+                             parent_death_signal=signal.SIGTERM)
         self.items.append((name, p))
         return p
 
@@ -216,37 +218,83 @@ def _wait_listening(netns: str, address: str, port: int, timeout_s: float,
     raise RunError(f"the mock robot at {address}:{port} did not listen within {timeout_s:g} s")
 
 
+class LocalBed:
+    """A testbed on this host, as a run uses it: brought up for the run (and removed
+    after) if it is not up, or shaped to the run's profile (and shaped back after)."""
+
+    def __init__(self, opt: LabOptions) -> None:
+        self.opt = opt
+        self.name = opt.testbed
+        self.previous = None
+        self.created = False
+
+    def meta(self) -> dict[str, Any]:
+        o = self.opt
+        return {"testbed": o.testbed, "topology": o.topology, "engine_requested": o.engine,
+                "robot": o.robot}
+
+    def open(self, profile) -> None:
+        from nmpc_testbed.lab import topology as topo
+        from nmpc_testbed.profiles import load_topology
+
+        try:
+            self.previous = topo.load_state(self.name)
+        except LabError:
+            self.previous = None
+        if self.previous is None:
+            topo.build(load_topology(self.opt.topology), profile, self.name, self.opt.engine)
+            self.created = True
+        else:
+            topo.shape(self.name, profile)
+        self.hosts = topo.load_state(self.name)
+
+    def apply(self, forward, backward, source: str) -> None:
+        from nmpc_testbed.lab import topology as topo
+
+        topo.apply_impairments(self.name, forward, backward, source=source)
+
+    def counters(self) -> Any:
+        from nmpc_testbed.lab import topology as topo
+
+        return topo.status(self.name).get("counters")
+
+    def close(self) -> None:
+        from nmpc_testbed.lab import topology as topo
+
+        if self.created and not self.opt.keep_testbed:
+            topo.teardown(self.name)
+        elif self.previous is not None:
+            topo.shape(self.name, self.previous.profile)
+
+
 def run_case_lab(case: Case, out: Path, options: LabOptions | None = None, *,
                  progress: Callable[[float], None] | None = None) -> dict[str, Any]:
     """Run ``case`` in the lab into the run folder ``out``; return its summary row."""
-    from nmpc_testbed.lab import topology as topo
-    from nmpc_testbed.profiles import load_topology
-
     opt = options or LabOptions()
-    folder = RunFolder.create(out, {**case_meta(case, "lab"), "lab": {
-        "testbed": opt.testbed, "topology": opt.topology, "engine_requested": opt.engine,
-        "robot": opt.robot}}, overwrite=True)
+    return run_case_on(LocalBed(opt), case, out, robot=opt.robot,
+                       robot_watchdog_s=opt.robot_watchdog_s, progress=progress)
+
+
+def run_case_on(bed, case: Case, out: Path, *, robot: str = "mock",
+                robot_watchdog_s: float | None = None,
+                progress: Callable[[float], None] | None = None) -> dict[str, Any]:
+    """Run ``case`` on a bed (where the bridge is: ``LocalBed``, or another host's, as
+    the UML box): ``bed.meta()``, ``open(profile)`` (then ``bed.hosts`` and its ``engine``),
+    ``apply(forward, backward, source)`` for schedule steps, ``counters()``, ``close()``."""
+    folder = RunFolder.create(out, {**case_meta(case, "lab"), "lab": bed.meta()}, overwrite=True)
     logs = folder.path / "logs"
     logs.mkdir(exist_ok=True)
-
-    # The testbed: ours to bring up and remove, or someone's to shape and restore.
-    previous = None
-    created = False
     try:
-        previous = topo.load_state(opt.testbed)
-    except LabError:
-        previous = None
-    try:
-        if previous is None:
-            topo.build(load_topology(opt.topology), case.profile, opt.testbed, opt.engine)
-            created = True
-        else:
-            topo.shape(opt.testbed, case.profile)
+        bed.open(case.profile)
     except BaseException:
-        folder.finish("partial", error="the testbed could not be brought up or shaped")
+        folder.finish("partial", error=f"the bed {bed.name!r} could not be brought up or shaped")
         raise
-    st = topo.load_state(opt.testbed)
-    keydir = Path(tempfile.mkdtemp(prefix="nmpc-run-key-"))
+    # In the testbed's own folder where there is one: `down` removes it, even after a
+    # runner killed before it could.
+    from nmpc_testbed.lab.topology import engine_dir
+
+    home = engine_dir(bed.name)
+    keydir = Path(tempfile.mkdtemp(prefix="nmpc-run-key-", dir=home if home.is_dir() else None))
     status = "complete"
     error: str | None = None
     interrupted = False
@@ -258,8 +306,8 @@ def run_case_lab(case: Case, out: Path, options: LabOptions | None = None, *,
 
         key = keydir / "key"
         wire.generate_key(key)
-        loop = LabLoop(opt.testbed, case, logs, key, robot=opt.robot,
-                       robot_watchdog_s=opt.robot_watchdog_s)
+        loop = LabLoop(bed.name, case, logs, key, robot=robot, robot_watchdog_s=robot_watchdog_s,
+                       hosts=bed.hosts)
         loop.start()
         t0_ns = loop.t0_ns
         schedule = list(case.profile.schedule)
@@ -268,8 +316,8 @@ def run_case_lab(case: Case, out: Path, options: LabOptions | None = None, *,
             now = time.time_ns()
             while schedule and now >= t0_ns + round(schedule[0].at_s * 1e9):
                 step = schedule.pop(0)
-                topo.apply_impairments(opt.testbed, step.forward, step.backward,
-                                       source=f"{case.profile.source} schedule at {step.at_s:g} s")
+                bed.apply(step.forward, step.backward,
+                          f"{case.profile.source} schedule at {step.at_s:g} s")
             if progress is not None:
                 progress(min(1.0, max(0.0, (now - t0_ns) / 1e9 / case.duration_s)))
             for name in ("plant", "controller"):
@@ -295,17 +343,14 @@ def run_case_lab(case: Case, out: Path, options: LabOptions | None = None, *,
         shutil.rmtree(keydir, ignore_errors=True)
         restore_error = None
         try:
-            counters = topo.status(opt.testbed).get("counters")
+            counters = bed.counters()
         except Exception as e:  # the folder must still be written
             counters = {"error": str(e)}
         try:
-            if created and not opt.keep_testbed:
-                topo.teardown(opt.testbed)
-            elif previous is not None:
-                topo.shape(opt.testbed, previous.profile)
+            bed.close()
         except Exception as e:
-            restore_error = f"could not restore testbed {opt.testbed!r}: {e}"
-        row = _finish(folder, case, t0_ns, status, error, codes, counters, restore_error, st)
+            restore_error = f"could not restore {bed.name!r}: {e}"
+        row = _finish(folder, case, t0_ns, status, error, codes, counters, restore_error, bed.hosts)
     if interrupted:
         raise KeyboardInterrupt
     return row

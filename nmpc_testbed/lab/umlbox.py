@@ -42,7 +42,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Callable, Mapping
@@ -50,7 +49,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from nmpc_testbed.errors import LabError, NeedsRootError, ProfileError, RunError
+from nmpc_testbed.errors import LabError, NeedsRootError, ProfileError
 from nmpc_testbed.lab import netns as ns
 from nmpc_testbed.profiles import (
     Impairment,
@@ -739,90 +738,46 @@ def _handle(name: str, msg: Mapping[str, Any]) -> dict[str, Any]:
 # --------------------------------------------------------------------------- a run
 
 
+class _BoxBed:
+    """The box as a run's bed (``experiments.lab.run_case_on``): shaped to the run's
+    profile, and back after."""
+
+    def __init__(self, box: UmlBox, robot: str) -> None:
+        self.box, self.name, self.robot = box, box.name, robot
+        self.previous = box.profile
+
+    def meta(self) -> dict[str, Any]:
+        b = self.box
+        return {"testbed": b.name, "topology": BOX_TOPOLOGY, "engine_requested": "netem",
+                "robot": self.robot, "box": {"kind": "uml", "guest_kernel": b.guest_kernel,
+                                             "taps": [b.hosts.controller.tap, b.hosts.plant.tap],
+                                             "realtime": b.realtime_notes}}
+
+    def open(self, profile) -> None:
+        if profile_to_table(profile) != profile_to_table(self.previous):
+            self.box.shape(profile)
+        self.hosts = self.box.hosts
+
+    def apply(self, forward, backward, source: str) -> None:
+        self.box.apply(forward, backward, source=source)
+
+    def counters(self) -> Any:
+        return self.box.status().get("counters")
+
+    def close(self) -> None:
+        if profile_to_table(self.box.profile) != profile_to_table(self.previous):
+            self.box.shape(self.previous)
+
+
 def run_case_box(case: Any, out: Path, box: UmlBox, *, robot: str = "mock",
                  robot_watchdog_s: float | None = None,
                  progress: Callable[[float], None] | None = None) -> dict[str, Any]:
     """Run ``case`` through the box into the run folder ``out``, as ``run_case_lab`` does
     on a testbed; the box is shaped to the case's profile and back. Its summary row."""
-    from nmpc_testbed import wire
-    from nmpc_testbed.experiments.lab import STOP_TIMEOUT_S as NODE_STOP_S
-    from nmpc_testbed.experiments.lab import LabLoop, _finish
-    from nmpc_testbed.experiments.runfolder import RunFolder
-    from nmpc_testbed.experiments.runner import case_meta
-    from nmpc_testbed.nodes.process import TAIL_S
+    from nmpc_testbed.experiments.lab import run_case_on
 
-    folder = RunFolder.create(out, {**case_meta(case, "lab"), "lab": {
-        "testbed": box.name, "topology": BOX_TOPOLOGY, "engine_requested": "netem",
-        "robot": robot, "box": {"kind": "uml", "guest_kernel": box.guest_kernel,
-                                "taps": [box.hosts.controller.tap, box.hosts.plant.tap],
-                                "realtime": box.realtime_notes}}},
-        overwrite=True)
-    logs = folder.path / "logs"
-    logs.mkdir(exist_ok=True)
-    previous = box.profile
-    try:
-        if profile_to_table(case.profile) != profile_to_table(previous):
-            box.shape(case.profile)
-    except BaseException:
-        folder.finish("partial", error="the UML box could not be shaped to the case's profile")
-        raise
-    keydir = Path(tempfile.mkdtemp(prefix="nmpc-run-key-"))
-    status, error, interrupted = "complete", None, False
-    codes: dict[str, int | None] = {}
-    loop: LabLoop | None = None
-    t0_ns = 0
-    try:
-        key = keydir / "key"
-        wire.generate_key(key)
-        loop = LabLoop(box.name, case, logs, key, robot=robot, robot_watchdog_s=robot_watchdog_s,
-                       hosts=box.hosts)
-        loop.start()
-        t0_ns = loop.t0_ns or 0
-        schedule = list(case.profile.schedule)
-        end_ns = t0_ns + round((case.duration_s + TAIL_S) * 1e9)
-        while True:
-            now = time.time_ns()
-            while schedule and now >= t0_ns + round(schedule[0].at_s * 1e9):
-                step = schedule.pop(0)
-                box.apply(step.forward, step.backward,
-                          source=f"{case.profile.source} schedule at {step.at_s:g} s")
-            if progress is not None:
-                progress(min(1.0, max(0.0, (now - t0_ns) / 1e9 / case.duration_s)))
-            for name in ("plant", "controller"):
-                p = loop.get(name)
-                if p is not None and p.poll() is not None and now < end_ns:
-                    raise RunError(f"the {name} node exited early (code {p.returncode}); "
-                                   f"see {logs / (name + '.out')}")
-            if all(loop.get(n).poll() is not None for n in ("plant", "controller")):
-                break
-            if now > end_ns + round(NODE_STOP_S * 1e9):
-                raise RunError("the nodes did not finish on time")
-            time.sleep(0.05)
-    except KeyboardInterrupt:
-        interrupted = True
-        status, error = "partial", "interrupted (Ctrl-C): robot stopped first, then the rest"
-    except BaseException as e:
-        status, error = "partial", f"{type(e).__name__}: {e}"
-        if not isinstance(e, Exception):
-            raise
-    finally:
-        codes = loop.stop() if loop is not None else {}
-        shutil.rmtree(keydir, ignore_errors=True)
-        restore_error = None
-        try:
-            counters = box.status().get("counters")
-        except Exception as e:  # the folder must still be written
-            counters = {"error": str(e)}
-        try:
-            if profile_to_table(box.profile) != profile_to_table(previous):
-                box.shape(previous)
-        except Exception as e:
-            restore_error = f"could not restore UML box {box.name!r}: {e}"
-        row = _finish(folder, case, t0_ns, status, error, codes, counters, restore_error,
-                      box.hosts)
-    if interrupted:
-        raise KeyboardInterrupt
-    return row
+    return run_case_on(_BoxBed(box, robot), case, out, robot=robot,
+                       robot_watchdog_s=robot_watchdog_s, progress=progress)
 
 
 # --------------------------------------------------------------------------- command line

@@ -8,6 +8,7 @@ and streaming afterwards.
 
 from __future__ import annotations
 
+import io
 import os
 import random
 import socket
@@ -50,7 +51,9 @@ def frame_strategy() -> st.SearchStrategy[bytes]:
 
 
 def _server() -> MockServer:
-    return MockServer(MockConfig(address="127.0.0.1"), log=open(os.devnull, "w"))
+    # A log that needs no closing: an open /dev/null left to the collector warns later,
+    # inside whatever test happens to run then.
+    return MockServer(MockConfig(address="127.0.0.1"), log=io.StringIO())
 
 
 def _conn(server: MockServer, kind: str) -> tuple[_Conn, socket.socket]:
