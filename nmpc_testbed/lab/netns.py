@@ -36,6 +36,7 @@ _MS_REC = 0x4000
 _MS_SHARED = 1 << 20
 _MNT_DETACH = 2
 _NETLINK_ROUTE = 0
+_PR_SET_PDEATHSIG = 1
 
 T = TypeVar("T")
 
@@ -225,24 +226,34 @@ class _Enter:
     look at the host's.
     """
 
-    def __init__(self, fd: int, libc: ctypes.CDLL) -> None:
+    def __init__(self, fd: int, libc: ctypes.CDLL, death_signal: int | None = None) -> None:
         self.fd, self.libc = fd, libc
+        self.death_signal = death_signal
+        self.parent = os.getpid()
 
     def __call__(self) -> None:
         if self.libc.setns(self.fd, CLONE_NEWNET) != 0:
             raise OSError(ctypes.get_errno(), "setns failed")
+        if self.death_signal:
+            self.libc.prctl(_PR_SET_PDEATHSIG, self.death_signal, 0, 0, 0)
+            if os.getppid() != self.parent:  # the parent died before the prctl
+                os.kill(os.getpid(), self.death_signal)
 
 
-def run_in_netns(netns: str, argv: Sequence[str], **popen_kwargs: Any) -> subprocess.Popen:
+def run_in_netns(netns: str, argv: Sequence[str], *, parent_death_signal: int | None = None,
+                 **popen_kwargs: Any) -> subprocess.Popen:
     """Start ``argv`` inside the named namespace; keyword arguments go to Popen.
 
-    FileNotFoundError if the namespace does not exist (or the program is missing).
+    ``parent_death_signal``: the child gets this signal when the process (the thread)
+    that started it dies, however it dies (PR_SET_PDEATHSIG), so a killed orchestrator
+    leaves nothing running. FileNotFoundError if the namespace does not exist (or the
+    program is missing).
     """
     path = netns_path(netns)
     fd = os.open(path, os.O_RDONLY | os.O_CLOEXEC)
     try:
         pass_fds = tuple(popen_kwargs.pop("pass_fds", ())) + (fd,)
-        return subprocess.Popen(list(argv), preexec_fn=_Enter(fd, _libc()),
+        return subprocess.Popen(list(argv), preexec_fn=_Enter(fd, _libc(), parent_death_signal),
                                 pass_fds=pass_fds, **popen_kwargs)
     finally:
         os.close(fd)
