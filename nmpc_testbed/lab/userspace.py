@@ -15,6 +15,11 @@ the model decide alike. Live changes go over a unix socket to the running consum
 (``Channel.reconfigure``: queued packets keep their release times, like ``tc qdisc
 change``).
 
+The consumer's reading, holding and releasing (``nfqueue_io``) run in C where the
+project's build made ``_nfqueue_io`` (scripts/bootstrap.sh; gcc and Python's headers),
+else in Python: same verdicts, more CPU per packet. ``health`` says which (``io``,
+``io_detail``) and why; ``UserspaceEngine(io="python")`` asks for the fallback.
+
 Fail closed: the rules have no ``--queue-bypass``, and fail-open is off, so with no
 consumer (dead, killed, never started) the kernel drops the queued traffic instead of
 passing it unimpaired; ``health`` says so.
@@ -59,14 +64,11 @@ from __future__ import annotations
 
 import contextlib
 import ctypes
-import errno
 import gc
-import heapq
 import json
 import os
 import random
 import secrets
-import select
 import shutil
 import signal
 import socket
@@ -83,6 +85,7 @@ from nmpc_testbed import channel as channel_module
 from nmpc_testbed.channel import Channel, distribution_table
 from nmpc_testbed.errors import LabError, NeedsRootError, ProfileError
 from nmpc_testbed.lab import nfqueue as nq
+from nmpc_testbed.lab.nfqueue_io import lateness_quantile_us, make_io
 from nmpc_testbed.lab.shaping import JITTER_SPREAD, Ports, auto_limit_packets
 from nmpc_testbed.profiles import (
     DIRECTIONS,
@@ -100,11 +103,15 @@ ETH_HLEN = 14
 # drops before Channel does (the consumer may be a little behind in reading).
 KERNEL_QUEUE_MARGIN = 8192
 # A verdict reaches the receiver about this much later (reinjection, bridge, veth),
-# measured here; releasing that early centres the delay error on zero.
-RELEASE_LEAD_US = 40.0
+# measured here; releasing that early centres the delay error on zero. (How late the
+# consumer wakes is measured and met by nfqueue_io itself: its wake-up advance.)
+RELEASE_LEAD_US = 20.0
 # One wake-up releases what is due within +-half of this, and the next wake-up comes no
 # sooner: it bounds wake-ups (and CPU) at high packet rates.
-RELEASE_QUANTUM_US = 100.0
+RELEASE_QUANTUM_US = 200.0
+# The consumer's I/O: "auto" is the C fast path when built (nfqueue_io_build), else the
+# Python one; "python" forces the fallback, "c" refuses to start without the fast path.
+IO_PATHS = ("auto", "c", "python")
 # SCHED_FIFO priority of the consumer: its wake-ups then preempt ordinary processes,
 # which is what keeps the p99 error small on a busy machine. Its CPU use is bounded by
 # the packet rate and the kernel's RT throttling; None keeps normal scheduling.
@@ -122,7 +129,6 @@ _CONSUMER_MODULE = "nmpc_testbed.lab.userspace"
 _CLONE_NEWNET = 0x40000000
 _PR_SET_TIMERSLACK = 29
 _SO_TIMESTAMPNS = 35
-_NLMSG_LEN_TYPE = struct.Struct("=IH")
 
 
 # --------------------------------------------------------------------------- values
@@ -347,11 +353,14 @@ class UserspaceEngine:
 
     def __init__(self, start_timeout_s: float = 10.0, release_lead_us: float = RELEASE_LEAD_US,
                  release_quantum_us: float = RELEASE_QUANTUM_US,
-                 realtime_priority: int | None = REALTIME_PRIORITY) -> None:
+                 realtime_priority: int | None = REALTIME_PRIORITY, io: str = "auto") -> None:
+        if io not in IO_PATHS:
+            raise ValueError(f"io = {io!r} (allowed: {', '.join(IO_PATHS)})")
         self.start_timeout_s = start_timeout_s
         self.release_lead_us = release_lead_us
         self.release_quantum_us = release_quantum_us
         self.realtime_priority = realtime_priority
+        self.io = io
 
     # -- what the host can do --------------------------------------------------------
 
@@ -402,7 +411,7 @@ class UserspaceEngine:
                 "paths": {"forward": forward.path, "backward": backward.path},
                 "release_lead_us": self.release_lead_us,
                 "release_quantum_us": self.release_quantum_us,
-                "realtime_priority": self.realtime_priority}
+                "realtime_priority": self.realtime_priority, "io": self.io}
 
     def plan(self, ports: Ports, forward: Impairment, backward: Impairment,
              *, seed: int | None = None) -> list[str]:
@@ -539,10 +548,10 @@ class UserspaceEngine:
         if not rules:
             problems.append(f"NFQUEUE rules missing in namespace {ports.switch_netns!r}")
         if status is not None:
-            for key in ("seed", "cpu_pct", "cpu_pct_total", "enobufs", "verdict_errors",
-                        "parse_errors", "wakeups",
-                        "late_releases", "max_late_ms",
-                        "uptime_s", "notes"):
+            for key in ("seed", "io", "io_detail", "cpu_pct", "cpu_pct_total", "enobufs",
+                        "verdict_errors", "parse_errors", "wakeups", "wake_advance_us",
+                        "late_releases", "max_late_ms", "release_lateness_us", "uptime_s",
+                        "notes"):
                 out[key] = status.get(key)
             out["backlog"] = {d: status["directions"][d]["counters"]["held"] for d in DIRECTIONS}
             out["kernel_queue"] = {d: status["directions"][d]["kernel"] for d in DIRECTIONS}
@@ -562,6 +571,9 @@ class UserspaceEngine:
         out["ok"] = not problems
         out["detail"] = "; ".join(problems) if problems else (
             f"consumer pid {pid} answering, rules in place")
+        if status is not None and status.get("io") != "c":
+            # Works, but costs more CPU per packet: say so where people look.
+            out["detail"] += f"; {status.get('io_detail')}"
         return out
 
     def remove(self, ports: Ports) -> None:
@@ -595,33 +607,28 @@ class _Direction:
     name: str
     queue: int
     channel: Channel
-    last_arrival_ns: int = 0
-    sent: int = 0
-    held: int = 0
     duplicates_unsent: int = 0
 
 
 class Consumer:
     """The process that holds packets: runs in the switch namespace, one loop, no threads.
 
-    How it sleeps, since the delay error is what users see:
-    - select() until the next release, timer slack cut to 1 ns, SCHED_FIFO when allowed
-      (wake-ups then preempt ordinary processes; a spin would cost a core at 10k pps);
-    - a wake-up releases everything due within half a ``release_quantum_us``, shifted
-      ``release_lead_us`` early for the verdict-to-wire time, and the next one comes no
-      sooner than a quantum later, so wake-ups stay bounded at high rates;
-    - arrival times are the kernel's receive stamps, so while every possible delay is
-      far longer than ``POLL_NS`` the socket is read every ``POLL_NS`` (at wake-ups for
-      releases) instead of waking for each packet;
-    - verdicts of one wake-up go out in one datagram; the hot path parses with a memo of
-      the attribute layout and allocates one heap tuple per packet; the cyclic GC is off
-      (frozen at start), collecting only young objects at housekeeping.
+    The reading, holding, releasing and sleeping are ``nfqueue_io``'s (in C when built,
+    else in Python; its docstring says how it sleeps, which is what the delay error
+    comes from); what is left here: the Channels (every packet's fate), duplicates and
+    corruption, live changes, the control socket and housekeeping. Also:
+    - timer slack cut to 1 ns, SCHED_FIFO when allowed (wake-ups then preempt ordinary
+      processes; a spin would cost a core at 10k pps);
+    - the cyclic GC is off (frozen at start), collecting only young objects at
+      housekeeping; the C path makes no Python objects per packet besides what
+      ``Channel.offer`` makes and frees.
     """
 
     HOUSEKEEPING_NS = 250_000_000
-    POLL_NS = 500_000
-    BATCH_BYTES = 1 << 16
-    DRAIN_MAX = 256
+    # The socket is read at least this often while lazy (see nfqueue_io), at most a
+    # quarter of the shortest possible hold; below POLL_MIN_NS it is read per packet.
+    POLL_MAX_NS = 2_000_000
+    POLL_MIN_NS = 500_000
 
     def __init__(self, netns: str, state_dir: Path) -> None:
         self.netns = netns
@@ -642,33 +649,22 @@ class Consumer:
             self.directions[d["queue"]] = _Direction(name, d["queue"], ch)
             self.limits[d["queue"]] = d["limit_packets"]
         self.bit_rng = random.Random(f"corrupt-bits:{self.seed}")
-        self.heap: list[tuple[int, int, int, int, bytes | None]] = []
-        self.tick = 0
-        self.batch = bytearray(self.BATCH_BYTES)
-        self.batch_off = 0
-        self.buf = bytearray(1 << 17)
-        self.parser = nq.PacketParser()
         # For duplicates: per output port, the one MAC behind it (and when to look again
         # if none), and the AF_PACKET socket that sends the copies.
         self.peer_macs: dict[int, tuple[bytes | None, float]] = {}
         self.injectors: dict[int, socket.socket] = {}
-        self.enobufs = 0
-        self.parse_errors = 0
-        self.wakeups = 0
-        self.late_releases = 0  # released more than LATE_NS after their time
-        self.max_late_ns = 0  # beyond LATE_NS
-        self.verdict_errors = 0
-        self.last_verdict_errno = 0
         self.stopping = False
         self.clients: dict[int, tuple[socket.socket, bytearray]] = {}
         self.started_mono = time.monotonic()
         self.cpu_samples: list[tuple[float, float]] = []
         self.cpu_start = time.process_time()
-        self.real_minus_mono_ns = time.time_ns() - time.monotonic_ns()
         self.lead_ns = int(config.get("release_lead_us", 0) * 1000)
         self.quantum_ns = int(config.get("release_quantum_us", 0) * 1000)
         self.realtime_priority = config.get("realtime_priority")
-        self._update_lazy()
+        self.io_wanted = config.get("io", "auto")
+        self.io: Any = None
+        self.io_kind = ""
+        self.io_note = ""
 
     # -- setup ---------------------------------------------------------------------------
 
@@ -692,6 +688,7 @@ class Consumer:
         self.stamp_sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
         self.nl = nq.NfqueueSocket()
         self.nl.sock.setblocking(True)  # sends block; receives use MSG_DONTWAIT
+        self.start_io(self.nl.fileno())
         for queue in self.directions:
             self.nl.bind(queue, kernel_queue_maxlen(self.limits[queue]))
         path = self.state_dir / SOCKET_FILE
@@ -703,6 +700,16 @@ class Consumer:
         self.listener.listen(8)
         self.listener.setblocking(False)
         self.socket_ino = os.stat(path).st_ino
+
+    def start_io(self, fd: int) -> None:
+        """The I/O part over the netlink socket ``fd`` (tests give a socketpair's)."""
+        self.io, self.io_kind, self.io_note = make_io(
+            fd, self._special, self._inject, prefer=self.io_wanted, lead_ns=self.lead_ns,
+            quantum_ns=self.quantum_ns, poll_ns=self.POLL_MAX_NS, late_ns=LATE_NS)
+        self.io.real_minus_mono_ns = time.time_ns() - time.monotonic_ns()
+        for queue, d in self.directions.items():
+            self.io.add_queue(queue, d.channel.offer)
+        self._update_lazy()
 
     def _check_br_netfilter(self) -> None:
         path = Path("/proc/sys/net/bridge/bridge-nf-call-iptables")
@@ -721,7 +728,7 @@ class Consumer:
     def run(self) -> None:
         signal.signal(signal.SIGTERM, self._on_signal)
         signal.signal(signal.SIGINT, self._on_signal)
-        # A signal also writes to this pipe, which select() watches: without it select
+        # A signal also writes to this pipe, which the loop watches: without it the wait
         # would resume after the handler and the loop notice only at its next timeout.
         self.wake_r, wake_w = os.pipe()
         os.set_blocking(self.wake_r, False)
@@ -730,51 +737,18 @@ class Consumer:
         gc.collect()
         gc.freeze()
         gc.disable()
-        nl_fd = self.nl.fileno()
         listen_fd = self.listener.fileno()
         self._handle_early()
         self._update_rlists()
-        heap = self.heap
         mono = time.monotonic_ns
-        sel = select.select
-        # A wake-up releases every packet due within half a quantum (shifted by the lead,
-        # which stands for the time from verdict to wire), and the next one comes no
-        # sooner than a quantum later: wake-ups are bounded, errors stay within +-half.
-        lead = self.lead_ns
-        quantum = self.quantum_ns
-        ahead = lead + quantum // 2
-        poll = self.POLL_NS
-        next_house = next_read = not_before = mono()
+        next_house = mono()
         while not self.stopping:
-            now = mono()
-            if heap and heap[0][0] <= now + ahead:
-                self._release(now + ahead)
-                not_before = now + quantum
-            lazy = self.lazy and heap
-            if lazy and now >= next_read:
-                # Arrival times come from the kernel's stamps, so packets may wait in the
-                # socket for a while (far less than any delay): fewer wake-ups and reads.
-                self._drain()
-                now = mono()
-                next_read = now + poll
-            if now >= next_house:
+            if mono() >= next_house:
                 self._housekeeping()
-                next_house = now + self.HOUSEKEEPING_NS
-            wait_ns = next_house - now
-            if heap:
-                wait_ns = min(wait_ns, max(heap[0][0] - ahead, not_before) - now)
-                if lazy:
-                    wait_ns = min(wait_ns, next_read - now)
-            self.wakeups += 1
-            try:
-                ready = sel(self.rlist_lazy if lazy else self.rlist, (), (),
-                            wait_ns / 1e9 if wait_ns > 0 else 0)[0]
-            except InterruptedError:
+                next_house = mono() + self.HOUSEKEEPING_NS
                 continue
-            for fd in ready:
-                if fd == nl_fd:
-                    self._drain()
-                elif fd == listen_fd:
+            for fd in self.io.run(self.rlist, next_house):
+                if fd == listen_fd:
                     self._accept()
                 elif fd == self.wake_r:
                     with contextlib.suppress(BlockingIOError):
@@ -784,94 +758,34 @@ class Consumer:
         self._shutdown()
 
     def _update_rlists(self) -> None:
-        base = [self.wake_r, self.listener.fileno(), *self.clients]
-        self.rlist = [self.nl.fileno(), *base]
-        self.rlist_lazy = base
+        self.rlist = [self.wake_r, self.listener.fileno(), *self.clients]
 
     def _update_lazy(self) -> None:
         """Lazy reading is safe when no packet can be due sooner than four polls."""
-        self.lazy = all(min_hold_s(d.channel.impairment) >= 4 * self.POLL_NS / 1e9
-                        for d in self.directions.values())
+        hold_ns = min(min_hold_s(d.channel.impairment) for d in self.directions.values()) * 1e9
+        poll_ns = int(min(self.POLL_MAX_NS, hold_ns / 4))
+        self.io.poll_ns = max(poll_ns, self.POLL_MIN_NS)
+        self.io.lazy = poll_ns >= self.POLL_MIN_NS
 
     def _on_signal(self, signum, frame) -> None:
         self.stopping = True
 
-    def _drain(self) -> None:
-        recv_into = self.nl.sock.recv_into
-        buf = self.buf
-        dontwait = socket.MSG_DONTWAIT
-        header = _NLMSG_LEN_TYPE.unpack_from
-        packet_type = nq.MSG_TYPE_PACKET
-        fields = self.parser.fields
-        mono = time.monotonic_ns
-        for _ in range(self.DRAIN_MAX):
-            try:
-                n = recv_into(buf, 0, dontwait)
-            except BlockingIOError:
-                break
-            except OSError as e:
-                if e.errno == errno.ENOBUFS:
-                    # The kernel could not hand us packets; it dropped them (and counts
-                    # them as user_dropped per queue).
-                    self.enobufs += 1
-                    continue
-                raise
-            try:
-                length, msg_type = header(buf, 0)
-                if msg_type == packet_type and length == n:  # the usual: one packet
-                    self._packet(fields(buf, 0, n), buf, mono(), 0, n)
-                else:
-                    self._handle(buf, n, mono())
-            except (ValueError, struct.error):
-                # The kernel sent something we cannot read: count it, keep serving the rest.
-                self.parse_errors += 1
-        self._flush()
+    # -- what nfqueue_io hands back: duplicates, corruption --------------------------------
 
-    def _handle(self, buf, n: int, recv_ns: int) -> None:
-        length, msg_type = _NLMSG_LEN_TYPE.unpack_from(buf, 0)
-        if msg_type == nq.MSG_TYPE_PACKET and length == n:  # the usual: one packet
-            self._packet(self.parser.fields(buf, 0, n), buf, recv_ns, 0, n)
-            return
-        for msg in nq.split_messages(buf, n):
-            if msg.msg_type == nq.MSG_TYPE_PACKET:
-                end = msg.offset + msg.length
-                self._packet(self.parser.fields(buf, msg.offset, end), buf, recv_ns,
-                             msg.offset, end)
-            elif msg.msg_type == nq.NLMSG_ERROR:
-                code = nq.error_code(buf, msg)
-                if code:
-                    self.verdict_errors += 1
-                    self.last_verdict_errno = code
-
-    def _packet(self, fields: tuple[int, int, int, int, int, int], buf, recv_ns: int,
-                start: int, end: int) -> None:
-        queue, packet_id, ts_ns, payload_offset, payload_len, original_len = fields
-        d = self.directions.get(queue)
-        if d is None:  # a queue we did not ask for: not ours to pass
-            self._verdict(queue, packet_id, nq.NF_DROP)
-            return
-        arrival = ts_ns - self.real_minus_mono_ns if ts_ns else recv_ns
-        if arrival > recv_ns:
-            arrival = recv_ns
-        if arrival < d.last_arrival_ns:
-            arrival = d.last_arrival_ns
-        d.last_arrival_ns = arrival
-        deliveries = d.channel.offer(arrival / 1e9, original_len + ETH_HLEN)
-        if not deliveries:
-            self._verdict(queue, packet_id, nq.NF_DROP)
-            return
+    def _special(self, queue: int, packet_id: int, deliveries, message: bytes) -> None:
+        """A packet whose deliveries are not one plain copy: duplicated and/or corrupted."""
+        d = self.directions[queue]
         if len(deliveries) > 1:
             # Duplicated: the kernel's verdict releases one copy, the other is sent on
             # the output port ourselves (Channel lists the extra copy first).
-            self._hold_copy(d, deliveries[0], buf, start, end)
+            self._hold_copy(d, deliveries[0], message)
         delivery = deliveries[-1]
         payload = None
-        if delivery.corrupted and payload_len > 0:
-            payload = self._flip_a_bit(buf[payload_offset:payload_offset + payload_len])
-        self.tick += 1
-        d.held += 1
-        heapq.heappush(self.heap, (int(delivery.release_s * 1e9), self.tick, queue,
-                                   packet_id, payload))
+        if delivery.corrupted:
+            _, _, _, offset, length, _ = nq.packet_fields(message, 0, len(message))
+            if length > 0:
+                payload = self._flip_a_bit(message[offset:offset + length])
+        self.io.hold(int(delivery.release_s * 1e9), queue, packet_id, payload)
 
     def _flip_a_bit(self, data) -> bytes:
         data = bytearray(data)
@@ -879,11 +793,12 @@ class Consumer:
         data[bit >> 3] ^= 1 << (bit & 7)
         return bytes(data)
 
-    def _hold_copy(self, d: _Direction, delivery, buf, start: int, end: int) -> None:
-        """Queue the second copy of a duplicated packet as a whole Ethernet frame, for
-        the port the packet leaves by (held as packet id -ifindex)."""
-        p = nq.parse_packet(buf, nq.NetlinkMessage(nq.MSG_TYPE_PACKET, 0, 0, start, end - start))
-        data = buf[p.payload_offset:p.payload_offset + p.payload_len] if p.payload_len else b""
+    def _hold_copy(self, d: _Direction, delivery, message: bytes) -> None:
+        """Hold the second copy of a duplicated packet as a whole Ethernet frame, for the
+        port the packet leaves by (held as packet id -ifindex)."""
+        p = nq.parse_packet(message, nq.NetlinkMessage(nq.MSG_TYPE_PACKET, 0, 0, 0,
+                                                       len(message)))
+        data = message[p.payload_offset:p.payload_offset + p.payload_len] if p.payload_len else b""
         port = p.physoutdev
         dst = (self._destination_mac(port, data)
                if port and len(data) == p.original_len else None)
@@ -892,10 +807,7 @@ class Consumer:
             return
         payload = self._flip_a_bit(data) if delivery.corrupted else bytes(data)
         frame = dst + p.hwaddr + struct.pack(">H", p.hw_protocol) + payload
-        self.tick += 1
-        d.held += 1
-        heapq.heappush(self.heap, (int(delivery.release_s * 1e9), self.tick, d.queue, -port,
-                                   frame))
+        self.io.hold(int(delivery.release_s * 1e9), d.queue, -port, frame)
 
     def _destination_mac(self, ifindex: int, ip_packet) -> bytes | None:
         """The frame's destination: from a multicast/broadcast IP address, else the one
@@ -920,7 +832,8 @@ class Consumer:
             self.peer_macs[ifindex] = (mac, now + 1.0)
         return mac
 
-    def _inject(self, d: _Direction, ifindex: int, frame: bytes) -> None:
+    def _inject(self, queue: int, ifindex: int, frame: bytes) -> bool:
+        """Send a duplicate's copy on its port; False (and counted) when it cannot go."""
         sock = self.injectors.get(ifindex)
         try:
             if sock is None:
@@ -929,63 +842,14 @@ class Consumer:
                 sock.bind((socket.if_indextoname(ifindex), 0))
             sock.send(frame)
         except OSError:
-            d.duplicates_unsent += 1
-            d.sent -= 1
-
-    def _release(self, now: int) -> None:
-        heap = self.heap
-        pop = heapq.heappop
-        directions = self.directions
-        batch = self.batch
-        pack = nq.pack_verdict_into
-        accept = nq.NF_ACCEPT
-        full = self.BATCH_BYTES - nq.VERDICT_LEN
-        # How late the consumer itself is (not counting the lead): what health reports.
-        late_after = time.monotonic_ns() - LATE_NS
-        while heap and heap[0][0] <= now:
-            release, _, queue, packet_id, payload = pop(heap)
-            if release < late_after:
-                self.late_releases += 1
-                if late_after - release > self.max_late_ns:
-                    self.max_late_ns = late_after - release
-            d = directions[queue]
-            d.held -= 1
-            d.sent += 1
-            if payload is None:  # the usual: a plain verdict, packed in place
-                if self.batch_off > full:
-                    self._flush()
-                self.batch_off = pack(batch, self.batch_off, queue, packet_id, accept)
-            elif packet_id < 0:
-                self._inject(d, -packet_id, payload)
-            else:
-                self._verdict_bytes(nq.verdict(queue, packet_id, nq.NF_ACCEPT, payload))
-        self._flush()
-
-    def _verdict(self, queue: int, packet_id: int, code: int) -> None:
-        if self.batch_off + nq.VERDICT_LEN > self.BATCH_BYTES:
-            self._flush()
-        self.batch_off = nq.pack_verdict_into(self.batch, self.batch_off, queue, packet_id, code)
-
-    def _verdict_bytes(self, data: bytes) -> None:
-        if self.batch_off + len(data) > self.BATCH_BYTES:
-            self._flush()
-        self.batch[self.batch_off:self.batch_off + len(data)] = data
-        self.batch_off += len(data)
-
-    def _flush(self) -> None:
-        if self.batch_off:
-            try:
-                self.nl.sock.send(memoryview(self.batch)[:self.batch_off])
-            except OSError as e:
-                # Those packets stay queued in the kernel; health shows the count.
-                self.verdict_errors += 1
-                self.last_verdict_errno = e.errno or 0
-            self.batch_off = 0
+            self.directions[queue].duplicates_unsent += 1
+            return False
+        return True
 
     # -- housekeeping, control -----------------------------------------------------------
 
     def _housekeeping(self) -> None:
-        self.real_minus_mono_ns = time.time_ns() - time.monotonic_ns()
+        self.io.real_minus_mono_ns = time.time_ns() - time.monotonic_ns()
         now = time.monotonic()
         self.cpu_samples.append((now, time.process_time()))
         while len(self.cpu_samples) > 2 and self.cpu_samples[1][0] < now - 5.0:
@@ -1022,13 +886,15 @@ class Consumer:
 
     def status(self) -> dict[str, Any]:
         kernel = self._kernel_queues()
+        io = self.io.stats()
         directions = {}
         for d in self.directions.values():
             k = kernel.get(d.queue, {"bound": False, "total": 0, "queue_dropped": 0,
                                      "user_dropped": 0})
             overruns = int(k["queue_dropped"]) + int(k["user_dropped"])
             ch = d.channel.counters()
-            counters = {**ch, "sent": d.sent, "held": d.held,
+            q = self.io.queue_stats(d.queue)
+            counters = {**ch, "sent": q["sent"], "held": q["held"],
                         "dropped": ch["dropped_loss"] + ch["dropped_limit"] + overruns,
                         "duplicates_unsent": d.duplicates_unsent, "overruns": overruns}
             directions[d.name] = {"queue": d.queue, "counters": counters, "kernel": k,
@@ -1039,16 +905,22 @@ class Consumer:
         window = (cpu - samples[0][1]) / (now - samples[0][0]) if samples and now > samples[0][0] else 0.0
         uptime = now - self.started_mono
         return {"ok": True, "pid": os.getpid(), "seed": self.seed, "directions": directions,
-                "enobufs": self.enobufs, "verdict_errors": self.verdict_errors,
-                "parse_errors": self.parse_errors,
-                "last_verdict_errno": self.last_verdict_errno,
+                "io": self.io_kind, "io_detail": self.io_note,
+                "enobufs": io["enobufs"], "verdict_errors": io["verdict_errors"],
+                "parse_errors": io["parse_errors"],
+                "last_verdict_errno": io["last_verdict_errno"],
                 "cpu_pct": round(100.0 * window, 2),
                 "cpu_pct_total": (round(100.0 * (cpu - self.cpu_start) / uptime, 2)
                                   if uptime > 0 else 0.0),
-                "uptime_s": round(uptime, 3), "notes": self.notes, "wakeups": self.wakeups,
-                "late_releases": self.late_releases,
-                "max_late_ms": round((self.max_late_ns + LATE_NS) / 1e6, 3)
-                if self.late_releases else 0.0}
+                "uptime_s": round(uptime, 3), "notes": self.notes, "wakeups": io["wakeups"],
+                "wake_advance_us": round(io["wake_advance_ns"] / 1e3, 1),
+                "late_releases": io["late_releases"],
+                "lateness_hist": io["lateness_hist"],
+                "release_lateness_us": {
+                    f"p{q * 100:g}": lateness_quantile_us(io["lateness_hist"], q)
+                    for q in (0.5, 0.99, 0.999)},
+                "max_late_ms": round((io["max_late_ns"] + LATE_NS) / 1e6, 3)
+                if io["late_releases"] else 0.0}
 
     def _table(self, name: str) -> tuple[int, ...]:
         try:
@@ -1060,8 +932,8 @@ class Consumer:
         """Packets that came while a config request waited for its ACK: theirs now."""
         early, self.nl.early = self.nl.early, []
         for data in early:
-            self._handle(bytearray(data), len(data), time.monotonic_ns())
-        self._flush()
+            self.io.handle(data, time.monotonic_ns())
+        self.io.flush()
 
     def reconfigure(self, directions: Mapping[str, Any],
                     tables: Mapping[str, list[int]] | None = None) -> None:
