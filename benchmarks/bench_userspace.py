@@ -11,7 +11,9 @@ first send to the last release.
 
 Goals (issue 3): delay error p99 <= 0.5 ms at 1,000 and at 10,000 pps; consumer <= 30 %
 of one core at 10,000 pps; loss within 3 sigma of 5 % over >= 20,000 packets per
-direction.
+direction. "10,000 pps" is judged both ways: 10,000 each way (20,000 through the
+consumer) and 10,000 in total (5,000 each way). Last, with no goal, the consumer's
+pure-Python I/O path (its fallback where the C one is not built) at 10,000 each way.
 
 The probe sender and receiver are separate processes (``python -m
 benchmarks.bench_userspace send|recv ...``), each entering its namespace itself, so
@@ -281,6 +283,41 @@ def consumer_pid(tb) -> int:
     return int((tb.ports.state_dir / PID_FILE).read_text())
 
 
+@dataclass(frozen=True, slots=True)
+class _Measured:
+    results: dict[str, ProbeResult]
+    cpu_pct: float
+    p99_ms: float
+
+
+def _measure(tb, engine, rate: int, count: int) -> _Measured:
+    """Probes at ``rate`` each way; prints what they and the consumer's health show."""
+    from nmpc_testbed.lab.nfqueue_io import lateness_quantile_us
+    from nmpc_testbed.lab.userspace import _control
+
+    pid = consumer_pid(tb)
+    before = _control(tb.ports.state_dir, {"op": "status"})
+    run = probe(tb, rate, count, {"forward": 0.100, "backward": 0.200}, consumer_pid=pid)
+    health = engine.health(tb.ports)
+    after = _control(tb.ports.state_dir, {"op": "status"})
+    late = after["late_releases"] - before["late_releases"]
+    wakeups = after["wakeups"] - before["wakeups"]
+    hist = [b - a for a, b in zip(before["lateness_hist"], after["lateness_hist"], strict=True)]
+    own = ", ".join(f"p{100 * q:g} {lateness_quantile_us(hist, q):+.0f}"
+                    for q in (0.01, 0.5, 0.99, 0.999))
+    print(f"-- {rate} pps x {count} each way at once ({2 * rate} pps through the consumer, "
+          f"{after['io']} I/O): consumer CPU {run.cpu_pct:.1f} % of one core over "
+          f"{run.window_s:.1f} s; {wakeups / run.window_s:.0f} wake-ups/s (advance "
+          f"{after['wake_advance_us']} us); health ok={health['ok']}, overruns "
+          f"{health.get('overruns')}, releases >0.5 ms late {late}; load average "
+          f"{os.getloadavg()[0]:.2f}")
+    print(f"   the consumer's own lateness (verdict sent - due, bins of 10 us) us: {own}")
+    for r in run.results.values():
+        print("   " + r.summary())
+    p99 = max(r.error_quantile_ms(0.99) for r in run.results.values())
+    return _Measured(run.results, run.cpu_pct, p99)
+
+
 def main() -> list:
     from benchmarks.goals import Goal
     from nmpc_testbed.lab.topology import testbed
@@ -301,37 +338,35 @@ def main() -> list:
     with testbed(load_topology("two-host"), profile, name=f"bu{os.getpid() % 10000}",
                  engine="userspace") as tb:
         from nmpc_testbed.lab.shaping import engine_by_name
+        from nmpc_testbed.lab.userspace import UserspaceEngine
 
         engine = engine_by_name("userspace")
-        pid = consumer_pid(tb)
+        health = engine.health(tb.ports)
+        print(f"consumer I/O: {health.get('io')}: {health.get('io_detail')}")
+        # "10,000 pps" read both ways: 10,000 each way (20,000 through the consumer), and
+        # 10,000 through the consumer in total (5,000 each way).
         for rate, count in ((1000, 20_000), (10_000, 40_000), (5_000, 40_000)):
-            run = probe(tb, rate, count, {"forward": 0.100, "backward": 0.200},
-                        consumer_pid=pid)
-            health = engine.health(tb.ports)
-            print(f"-- {rate} pps x {count} each way at once ({2 * rate} pps through the "
-                  f"consumer): consumer CPU {run.cpu_pct:.1f} % of one core over "
-                  f"{run.window_s:.1f} s; health ok={health['ok']}, overruns "
-                  f"{health.get('overruns')}, releases >0.5 ms late so far "
-                  f"{health.get('late_releases')} (worst {health.get('max_late_ms')} ms); "
-                  f"load average {os.getloadavg()[0]:.2f}")
-            for r in run.results.values():
-                print("   " + r.summary())
-            p99 = max(r.error_quantile_ms(0.99) for r in run.results.values())
-            if rate == 5_000:  # the 10,000 pps goal read as the consumer's total
-                goals.append(Goal("userspace consumer CPU @ 10000 pps total (5000 each way)",
-                                  run.cpu_pct, "<=", 30.0, "%"))
-                continue
-            goals.append(Goal(f"userspace delay error p99 @ {rate} pps each way", p99, "<=",
-                              0.5, "ms"))
-            if rate == 10_000:
-                goals.append(Goal("userspace consumer CPU @ 10000 pps each way", run.cpu_pct,
-                                  "<=", 30.0, "%"))
+            run = _measure(tb, engine, rate, count)
+            total = " total" if rate == 5_000 else " each way"
+            label = f"{2 * rate} pps{total}" if rate == 5_000 else f"{rate} pps{total}"
+            goals.append(Goal(f"userspace delay error p99 @ {label}", run.p99_ms, "<=", 0.5,
+                              "ms"))
+            if rate != 1000:
+                goals.append(Goal(f"userspace consumer CPU @ {label}", run.cpu_pct, "<=", 30.0,
+                                  "%"))
             for r in run.results.values():
                 sigma = math.sqrt(0.05 * 0.95 / r.sent)
-                goals.append(Goal(f"userspace {r.direction} loss |error| @ {rate} pps "
+                goals.append(Goal(f"userspace {r.direction} loss |error| @ {label} "
                                   f"(n={r.sent}), in sigmas", abs(r.loss - 0.05) / sigma,
                                   "<=", 3.0))
         print("counters:", json.dumps(engine.counters(tb.ports)))
+        # For comparison, no goal: the pure-Python I/O path the engine falls back to.
+        seed = engine.health(tb.ports).get("seed")
+        engine.remove(tb.ports)
+        fallback = UserspaceEngine(io="python")
+        fallback.apply(tb.ports, tb.forward, tb.backward, seed=seed)
+        print("the Python I/O fallback, for comparison (no goal):")
+        _measure(tb, fallback, 10_000, 40_000)
     steal1 = cpu_steal_ticks()
     print(f"machine: the hypervisor took {100 * (steal1[0] - steal0[0]) / max(1, steal1[1] - steal0[1]):.1f} % "
           f"of CPU time during the benchmark (steal); a bare SCHED_FIFO sleeper is late "

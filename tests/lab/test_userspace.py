@@ -171,6 +171,38 @@ def test_each_direction_gets_its_own_delay_and_loss(make_testbed, bench):
     _assert_delayed(bwd, 80, f"{table}; {note}")
 
 
+def test_health_names_the_io_path_and_the_python_fallback_impairs_alike(make_testbed, bench):
+    from nmpc_testbed.lab import nfqueue_io
+
+    table = {"forward": {"delay_ms": 30, "loss_pct": 10}, "backward": {"delay_ms": 10}}
+    engine = engine_by_name("userspace")
+
+    def measure(tb):
+        # The default path first: the C one where this tree has it built, and why not.
+        fast, why = nfqueue_io.load_fast()
+        health = engine.health(tb.ports)
+        assert (health["io"], health["io_detail"]) == ("c" if fast else "python", why), health
+        # Then the fallback, on the same testbed and seed.
+        seed = health["seed"]
+        engine.remove(tb.ports)
+        us.UserspaceEngine(io="python").apply(tb.ports, tb.forward, tb.backward, seed=seed)
+        return bench.probe(tb, 500, 2000, {"forward": 0.030, "backward": 0.010})
+
+    tb, run, note = on_time(make_testbed, table, measure)
+    health = engine.health(tb.ports)
+    assert health["ok"] and health["io"] == "python", health
+    assert "Python I/O path (asked for)" in health["detail"], health
+    fwd, bwd = run.results["forward"], run.results["backward"]
+    _assert_loss(fwd, 0.10, str(table))
+    assert bwd.received == bwd.sent, bwd.summary()
+    counters = engine.counters(tb.ports)
+    assert counters["forward"]["sent"] == fwd.received, counters
+    assert counters["forward"]["dropped_loss"] == fwd.sent - fwd.received, counters
+    judge_timing(note)
+    _assert_delayed(fwd, 30, f"{table}; {note}")
+    _assert_delayed(bwd, 10, f"{table}; {note}")
+
+
 def test_ingress_path_queues_by_the_port_packets_enter_by(make_testbed, bench):
     table = {"forward": {"delay_ms": 30, "path": "ingress"}, "backward": {"delay_ms": 10}}
     tb, run, note = on_time(make_testbed, table, lambda tb: bench.probe(
