@@ -15,10 +15,10 @@ Two backends, both built once in ``Mpc.build``:
   on u, general constraints on the predicted angle and velocity). Because H is positive
   definite, the unconstrained optimum (a precomputed linear map of x0 and the reference)
   IS the QP optimum whenever it meets every constraint; that is checked for all joints
-  in one matrix product. For a joint where it does not, the step next tries exact
-  certificates for saturation at the start of the horizon (see ``_DaqpBackend``), and
-  only then runs DAQP, warm-started from the joint's previous active set (carried in
-  ``MpcMemory.warm``).
+  in one matrix product. Otherwise one call of a dual active-set solver in C
+  (``_active_set.c``, see ``_DaqpBackend``) solves all six joints exactly, each
+  warm-started from its previous active set (carried in ``MpcMemory.warm``); DAQP
+  solves any joint that solver gives up on.
 - ``osqp`` (the paper's solver): ONE sparse QP for all six joints (states and inputs as
   variables, dynamics as equalities), set up once; per step only q, l, u change, warm
   started from the previous primal/dual pair in ``MpcMemory.warm``. Tolerance 1e-6 with
@@ -83,8 +83,9 @@ class MpcMemory:
 
     t_s:        controller time at which ``u_sequence`` was computed.
     u_sequence: (N, 6) the last optimal plan (the fallback shifts it).
-    warm:       backend warm start: DAQP (6, 3N) int32 active-set flags per joint
-                (u bounds, then angle/velocity rows); OSQP a (primal, dual) pair.
+    warm:       backend warm start: for ``daqp`` (6, 3N) int32 active-set flags per
+                joint (u bounds, then angle/velocity rows; DAQP's "sense": 1 at the
+                upper bound, 3 at the lower); OSQP a (primal, dual) pair.
     """
 
     t_s: float
@@ -190,26 +191,24 @@ def _gain(qp: CondensedQp) -> UnconstrainedGain:
 class _DataMaps:
     """Linear maps of one joint's data row
 
-        d = (q0, qd0, r_0 angle, r_0 velocity, r_1 .. r_N (angle, velocity), 1, 0)
+        d = (q0, qd0, r_0 angle, r_0 velocity, r_1 .. r_N (angle, velocity))
 
-    (length 2N + 6). The constant 1 lets affine laws be one product; r_0 has zero
-    weights (the cost does not use it) but a NaN/inf there still makes a product
-    non-finite (0 * inf = nan), which is how a step spots bad input.
+    (length 2N + 4). r_0 has zero weights (the cost does not use it) but a NaN/inf there
+    still makes a product non-finite (0 * inf = nan), which is how a step spots bad input.
     """
 
     u_opt: np.ndarray  # (N, D) unconstrained optimum U*
     x_opt: np.ndarray  # (2N, D) its predicted states X*
     f: np.ndarray  # (N, D) linear term f = G^T Qbar (Phi x0 - r)
     free: np.ndarray  # (2N, D) free response Phi x0
-    const: int  # column of the constant 1
 
 
 def _data_maps(qp: CondensedQp, gain: UnconstrainedGain) -> _DataMaps:
     n = qp.hessian.shape[0]
-    width = 2 * n + 6
+    width = 2 * n + 4
     u_opt = np.zeros((n, width))
     u_opt[:, :2] = gain.k_state
-    u_opt[:, 4:4 + 2 * n] = gain.k_reference
+    u_opt[:, 4:] = gain.k_reference
     free = np.zeros((2 * n, width))
     free[:, :2] = qp.phi
     x_opt = free + qp.gamma @ u_opt
@@ -217,35 +216,73 @@ def _data_maps(qp: CondensedQp, gain: UnconstrainedGain) -> _DataMaps:
           else qp.state_weight[:, None] * qp.gamma)
     f = np.zeros((n, width))
     f[:, :2] = qg.T @ qp.phi  # straight from the definition, not as -H U*
-    f[:, 4:4 + 2 * n] = -qg.T
-    return _DataMaps(u_opt=u_opt, x_opt=x_opt, f=f, free=free, const=2 * n + 4)
+    f[:, 4:] = -qg.T
+    return _DataMaps(u_opt=u_opt, x_opt=x_opt, f=f, free=free)
+
+
+def _row_scale(qp: CondensedQp) -> np.ndarray:
+    """(3N,) factors that take (U, X) to the rows z the step checks: U as it is, X scaled
+    so that its bounds are +-u_max too."""
+    n = qp.hessian.shape[0]
+    return np.concatenate([np.ones(n), qp.u_max / qp.x_bound])
+
+
+def _constraint_gram(qp: CondensedQp) -> np.ndarray:
+    """M = A H^-1 A^T for the rows z = A U + (free response), A = scale * [I; Gamma].
+
+    With an active set W (rows held at s_W u_max) the equality-constrained optimum is
+    z = z* - M[:, W] lambda, M[W, W] lambda = z*_W - s_W u_max: everything the dual
+    active-set method needs, in the rows' own terms."""
+    n = qp.hessian.shape[0]
+    a = np.vstack([np.eye(n), qp.gamma]) * _row_scale(qp)[:, None]
+    h_inv = np.linalg.inv(qp.hessian)
+    gram = a @ (0.5 * (h_inv + h_inv.T)) @ a.T
+    return np.ascontiguousarray(0.5 * (gram + gram.T))
+
+
+def _load_kernel() -> Any:
+    try:
+        from nmpc_testbed.control import _active_set
+    except ImportError as e:  # a source tree whose C extension was never built
+        raise ImportError(
+            "nmpc_testbed.control._active_set (the MPC's C solver) is not built: run "
+            "`make setup` (or `pip install -e .`) in the project folder") from e
+    return _active_set
 
 
 class _DaqpBackend:
-    """Per-joint condensed QPs, for the joints whose unconstrained optimum breaks a bound.
+    """Per-joint condensed QPs, solved exactly, for the joints whose unconstrained optimum
+    breaks a bound.
 
-    First a certificate, then DAQP. Saturation at the start of the horizon (u_0 .. u_{k-1}
-    all at +u_max or all at -u_max, nothing else active) is by far the most common active
-    set in tracking transients. For each of these 2N active sets the equality-constrained
-    optimum and its multipliers are affine in the data row, precomputed here; the KKT
-    conditions (every bound met, every multiplier of the right sign) then reduce to one
-    product and one max. When they hold, that solution IS the QP optimum (convex QP,
-    KKT sufficient). The sets tried are the joint's previous one and its neighbours;
-    otherwise DAQP solves the joint, warm-started from the previous active set.
-    One DAQP workspace serves every joint (their QPs differ only in f and the bounds).
+    First a dual active-set method (Goldfarb-Idnani) in C (``_active_set.c``), one call for
+    all six joints, on the constraint rows z (see ``_constraint_gram``): it starts from the
+    joint's previous active set (``MpcMemory.warm``; from one step to the next the active
+    set mostly stays or changes by a row or two), drops rows whose multipliers have the
+    wrong sign, then adds the most violated row at a time. It finishes by solving the
+    multipliers of its final set afresh and checking every KKT condition (bounds to 1e-9
+    of u_max, multiplier signs): then the result is THE optimum (convex QP, KKT
+    sufficient). A joint it reports infeasible, or that hits its iteration limit or fails
+    the final check, is solved by DAQP, warm-started from the same previous active set;
+    a DAQP failure fails the step (the caller falls back). One DAQP workspace serves every
+    joint (their QPs differ only in f and the bounds).
     """
 
     name = "daqp"
     # Bounds and multiplier signs may be met only to round-off; this is far inside the
     # 1e-6 accuracy the inputs need.
-    _CERTIFY_TOL = 1e-9
+    _TOL = 1e-9
 
-    def __init__(self, qp: CondensedQp, maps: _DataMaps) -> None:
+    def __init__(self, qp: CondensedQp, maps: _DataMaps, max_iterations: int | None = None) -> None:
         import daqp
 
         n = qp.hessian.shape[0]
+        self._kernel = _load_kernel()
         self._qp = qp
         self._n = n
+        self._gram = _constraint_gram(qp)
+        # A joint needs at most N adds; drops come on top. Past this, DAQP takes the joint.
+        self._max_iterations = 10 * n if max_iterations is None else max_iterations
+        self._status = np.zeros(N_JOINTS, dtype=np.intc)  # scratch, read right after the call
         self._model = daqp.Model()
         zeros = np.zeros(3 * n, dtype=np.intc)
         self._upper0 = np.concatenate([np.full(n, qp.u_max), qp.x_bound])
@@ -263,124 +300,65 @@ class _DaqpBackend:
         # Writable on purpose: DAQP's wrapper takes int buffers as writable memoryviews
         # (it copies them and never writes to them).
         self.empty_warm = np.zeros((N_JOINTS, 3 * n), dtype=np.intc)
-        self._regions, self._region_of = _saturation_regions(qp, maps, self._CERTIFY_TOL)
 
-    def solve(self, data: np.ndarray, u_unconstrained: np.ndarray, joints: list[int],
-              warm: Any) -> tuple[np.ndarray | None, Any, str]:
-        """Solve the joints listed in ``joints``; the others keep their unconstrained
-        optimum (it is feasible there). ``data`` is the step's (6, D) data rows,
-        ``u_unconstrained`` (6, N). Returns (U (6, N) or None, warm, detail)."""
+    def solve(self, z: np.ndarray, data: np.ndarray, warm: Any) -> tuple[np.ndarray | None, Any, str]:
+        """All six joints from z (6, 3N) (their unconstrained optima U*, then X* scaled to
+        u_max: C-contiguous) and their data rows (6, D). Returns (U (6, N) or None, warm,
+        detail)."""
         if not (isinstance(warm, np.ndarray) and warm.shape == self.empty_warm.shape
-                and warm.dtype == self.empty_warm.dtype):
+                and warm.dtype == self.empty_warm.dtype and warm.flags.c_contiguous):
             warm = self.empty_warm
         n, u_max = self._n, self._qp.u_max
-        new_warm = self.empty_warm.copy()
-        u = u_unconstrained.copy()
-        pending = []
-        certified = 0
-        for j in joints:
-            region = self._certify(data[j], warm[j], u_unconstrained[j, 0])
-            if region is None:
-                pending.append(j)
-                continue
-            certified += 1
-            u[j], new_warm[j] = region
-        iterations = 0
+        u = np.empty((N_JOINTS, n))
+        new_warm = np.empty_like(self.empty_warm)
+        iterations = self._kernel.solve(self._gram, z, warm, u, new_warm, self._status, n, u_max,
+                                        self._TOL * u_max, self._TOL * u_max,
+                                        self._max_iterations)
+        status = self._status.tolist()
+        constrained = N_JOINTS - status.count(0)
+        pending = [j for j, s in enumerate(status) if s < 0]
+        detail = f"constrained joints={constrained} iterations={iterations} daqp={len(pending)}"
         if pending:
-            # Per joint, one product gives f and the free response; the bounds on (U, X)
-            # take the free response to the right-hand side.
-            g = data[pending] @ self._f_free_t  # (k, N + 3N)
-            free = g[:, n:]
-            upper = self._upper0 - free
-            lower = self._lower0 - free
-            for row, j in enumerate(pending):
-                f = g[row, :n]
-                x, fval, flag, info = self._solve_one(f, upper[row], lower[row], warm[j])
-                iterations += info["iterations"]
-                if flag != 1 and warm[j].any():
-                    # A stale active set can make the start overdetermined: retry from empty.
-                    x, fval, flag, info = self._solve_one(f, upper[row], lower[row],
-                                                          self.empty_warm[j])
-                    iterations += info["iterations"]
-                if flag != 1 or not math.isfinite(fval):
-                    return None, warm, f"daqp joint {j}: {_DAQP_EXIT.get(flag, flag)}"
-                lam = info["lam"]
-                active = new_warm[j]
-                active[lam > 0] = _ACTIVE_UPPER
-                active[lam < 0] = _ACTIVE_LOWER
-                u[j] = x
-        # Tolerances and round-off may leave |u| a hair above the bound.
-        np.maximum(u, -u_max, out=u)
-        np.minimum(u, u_max, out=u)
-        return u, new_warm, (f"constrained joints={len(joints)} certified={certified} "
-                             f"daqp={len(pending)} iterations={iterations}")
+            u, why = self._daqp(u, new_warm, data, warm, pending)
+            if u is None:
+                return None, warm, why
+            detail += f" ({why})"
+        return u, new_warm, detail
 
-    def _certify(self, d: np.ndarray, sense: np.ndarray,
-                 u0_unconstrained: float) -> tuple[np.ndarray, np.ndarray] | None:
-        """The optimum if a saturation region near the previous active set certifies."""
-        n = self._n
-        previous = self._region_of.get(sense.tobytes())
-        if previous is None:
-            # Entering saturation (or leaving an unusual set): u_0 alone at its bound.
-            candidates = [(1, 1 if u0_unconstrained > 0 else -1)]
-        else:
-            k, sign = previous
-            # The saturated stretch most often stays, else shrinks by one step (the plan
-            # advances) or grows (a new error); measured on the benchmark's runs.
-            candidates = [(k, sign), (k - 1, sign), (k + 1, sign)]
-        for k, sign in candidates:
-            region = self._regions.get((k, sign))
-            if region is None:
-                continue
-            law, sense_row = region
-            out = d @ law
-            if out[n:].max() <= 0.0:
-                return out[:n], sense_row
-        return None
+    def _daqp(self, u: np.ndarray, new_warm: np.ndarray, data: np.ndarray, warm: np.ndarray,
+              joints: list[int]) -> tuple[np.ndarray | None, str]:
+        n, u_max = self._n, self._qp.u_max
+        # Per joint, one product gives f and the free response; the bounds on (U, X)
+        # take the free response to the right-hand side.
+        g = data[joints] @ self._f_free_t  # (k, N + 3N)
+        free = g[:, n:]
+        upper = self._upper0 - free
+        lower = self._lower0 - free
+        iterations = 0
+        for row, j in enumerate(joints):
+            f = g[row, :n]
+            x, fval, flag, info = self._solve_one(f, upper[row], lower[row], warm[j])
+            iterations += info["iterations"]
+            if flag != 1 and warm[j].any():
+                # A stale active set can make the start overdetermined: retry from empty.
+                x, fval, flag, info = self._solve_one(f, upper[row], lower[row],
+                                                      self.empty_warm[j])
+                iterations += info["iterations"]
+            if flag != 1 or not math.isfinite(fval):
+                return None, f"daqp joint {j}: {_DAQP_EXIT.get(flag, flag)}"
+            lam = info["lam"]
+            active = new_warm[j]
+            active[:] = 0
+            active[lam > 0] = _ACTIVE_UPPER
+            active[lam < 0] = _ACTIVE_LOWER
+            # Tolerances and round-off may leave |u| a hair above the bound.
+            np.clip(x, -u_max, u_max, out=u[j])
+        return u, f"daqp iterations={iterations}"
 
     def _solve_one(self, f: np.ndarray, upper: np.ndarray, lower: np.ndarray,
                    sense: np.ndarray) -> tuple:
         self._model.update(f=f, bupper=upper, blower=lower, sense=sense)
         return self._model.solve()
-
-
-def _saturation_regions(qp: CondensedQp, maps: _DataMaps, tol: float) -> tuple[dict, dict]:
-    """For k = 1..N and sign +-1: W = {u_0 .. u_{k-1} = sign u_max}. Returns
-    {(k, sign): (law (D, 7N + k), sense row)} and {sense bytes: (k, sign)}.
-
-    With S = Hinv[:k, :k], lambda = S^-1 (U*_W - sign u_max) and
-    U = U* - Hinv[:, :k] lambda (the equality-constrained optimum). ``law`` maps a data row
-    to (U, then the certificate rows): every row but the first N must be <= 0 for KKT:
-    U and X within bounds (both signs, scaled to the bound) and sign * lambda >= 0.
-    """
-    n = qp.hessian.shape[0]
-    h_inv = np.linalg.inv(qp.hessian)
-    h_inv = 0.5 * (h_inv + h_inv.T)
-    const = np.zeros(maps.u_opt.shape[1])
-    const[maps.const] = 1.0
-    regions: dict = {}
-    region_of: dict = {}
-    for k in range(1, n + 1):
-        s_inv = np.linalg.inv(h_inv[:k, :k])
-        for sign in (1, -1):
-            target = sign * qp.u_max * np.outer(np.ones(k), const)  # (k, D)
-            lam = maps.u_opt[:k] - target  # S lambda = U*_W - sign u_max, then S^-1
-            lam = s_inv @ lam
-            u = maps.u_opt - h_inv[:, :k] @ lam  # (N, D)
-            x = maps.free + qp.gamma @ u
-            # Rows <= 0 iff feasible: (+-U - u_max) / u_max, (+-X - x_bound) / x_bound,
-            # and -sign lambda (scaled to be O(1)).
-            u_rows = np.vstack([u, -u]) / qp.u_max - np.outer(np.ones(2 * n), const)
-            xb = np.concatenate([qp.x_bound, qp.x_bound])[:, None]
-            x_rows = np.vstack([x, -x]) / xb - np.outer(np.ones(4 * n), const)
-            lam_rows = -sign * lam / qp.u_max
-            cert = np.vstack([u_rows, x_rows, lam_rows]) - tol * const
-            law = np.ascontiguousarray(np.vstack([u, cert]).T)  # (D, N + 6N + k)
-            sense_row = np.zeros(3 * n, dtype=np.intc)
-            sense_row[:k] = _ACTIVE_UPPER if sign > 0 else _ACTIVE_LOWER
-            regions[(k, sign)] = (law, sense_row)
-            region_of[sense_row.tobytes()] = (k, sign)
-    return regions, region_of
 
 
 class _OsqpBackend:
@@ -458,7 +436,7 @@ class Mpc:
     """The paper's MPC for six joints. Make one with ``Mpc.build``; then call ``step``."""
 
     __slots__ = ("name", "horizon", "dt_s", "solver", "weights", "model", "qp", "gain",
-                 "_backend", "_map_t", "_const", "_zero_seq")
+                 "_backend", "_map_t", "_zero_seq")
 
     def __init__(self, *, horizon: int, dt_s: float, solver: str, weights: MpcWeights,
                  model: DiscreteModel, qp: CondensedQp, gain: UnconstrainedGain,
@@ -478,8 +456,6 @@ class Mpc:
         maps = _data_maps(qp, gain)
         scale = (qp.u_max / qp.x_bound)[:, None]
         self._map_t = np.ascontiguousarray(np.vstack([maps.u_opt, maps.x_opt * scale]).T)
-        self._const = np.zeros((N_JOINTS, 1, 2))
-        self._const[:, 0, 0] = 1.0
         self._zero_seq = np.zeros((n, N_JOINTS))
         self._zero_seq.flags.writeable = False
 
@@ -529,9 +505,9 @@ class Mpc:
         if not isinstance(memory, MpcMemory) or memory.u_sequence.shape != (n, N_JOINTS):
             memory = None
         warm_in = None if memory is None else memory.warm
-        # One data row per joint (see _DataMaps): x0, r_0 .. r_N, the constant (1, 0).
-        data = np.concatenate((x0[:, None, :], reference.transpose(1, 0, 2), self._const),
-                              axis=1).reshape(N_JOINTS, 2 * n + 6)
+        # One data row per joint (see _DataMaps): x0, r_0 .. r_N.
+        data = np.concatenate((x0[:, None, :], reference.transpose(1, 0, 2)),
+                              axis=1).reshape(N_JOINTS, 2 * n + 4)
         z = data @ self._map_t  # (6, 3N): U*, then X* scaled to the input bound
         z_abs = np.abs(z)
         z_max = z_abs.max()
@@ -548,9 +524,7 @@ class Mpc:
                 # The unconstrained optimum meets every bound of every joint: it is the optimum.
                 return self._optimal(t_s, u_unc.T, backend.empty_warm, start,
                                      "unconstrained optimum")
-            row_max = z_abs.max(axis=1).tolist()
-            infeasible = [j for j, value in enumerate(row_max) if value > u_max]
-            u, warm, detail = backend.solve(data, u_unc, infeasible, warm_in)
+            u, warm, detail = backend.solve(z, data, warm_in)
         else:
             u, warm, detail = backend.solve(x0, data[:, 4:4 + 2 * n], warm_in)
         if u is not None:

@@ -10,10 +10,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import HealthCheck, given, settings, strategies
 from scipy.linalg import solve_discrete_are
 
 from nmpc_testbed.control.model import JointModel, discretize, propagate
-from nmpc_testbed.control.mpc import Mpc, MpcMemory, MpcWeights
+from nmpc_testbed.control.mpc import Mpc, MpcMemory, MpcWeights, _DaqpBackend, _data_maps
 
 DT = 0.05
 N = 30
@@ -150,38 +151,145 @@ def test_unconstrained_optimum_matches_kkt(daqp: Mpc) -> None:
         np.testing.assert_allclose(st.u_sequence[:, j], u_kkt, atol=1e-9)
 
 
-def test_every_path_gives_the_certified_optimum(daqp: Mpc) -> None:
-    # A closed loop of steps of growing size on all joints and a sine: it goes through
-    # the unconstrained shortcut, the saturation certificates and DAQP itself.
+def staircase_reference_at(t: float) -> np.ndarray:
+    """Steps of growing size on joints 1..5 at t = 0.5 s (the preview sees them coming),
+    a sine on joint 0 that jumps at the same time: long saturated stretches at the start,
+    in the middle and at the end of the horizon, of both signs."""
     targets = np.array([2.5, -2.0, 1.5, -1.0, 0.5, 0.2])
+    ref = hold_reference(targets if t >= 0.5 else np.zeros(6))
+    ref[:, 0] = sine_reference(t)[:, 0] + (targets[0] if t >= 0.5 else 0.0)
+    t_rows = t + DT * np.arange(N + 1)
+    ref[:, 1:, 0] = np.where(t_rows[:, None] >= 0.5, targets[1:], 0.0)
+    return ref
 
-    def reference_at(t: float) -> np.ndarray:
-        ref = hold_reference(targets if t >= 0.5 else np.zeros(6))
-        ref[:, 0] = sine_reference(t)[:, 0] + (targets[0] if t >= 0.5 else 0.0)
-        # the preview sees the jump coming
-        t_rows = t + DT * np.arange(N + 1)
-        ref[:, 1:, 0] = np.where(t_rows[:, None] >= 0.5, targets[1:], 0.0)
-        return ref
 
-    states = closed_loop_states(daqp, reference_at, np.zeros((6, 2)), 160)
+def assert_certified(x: np.ndarray, ref: np.ndarray, u_sequence: np.ndarray, what: str) -> None:
+    r = ref[1:].transpose(1, 0, 2).reshape(6, 2 * N)
+    for j in range(6):
+        ok, u_kkt = kkt_certify(x[j], r[j], u_sequence[:, j])
+        assert ok, f"{what}: joint {j} is not the optimum"
+        np.testing.assert_allclose(u_sequence[:, j], u_kkt, atol=1e-8)
+
+
+def detail_count(detail: str, key: str) -> int:
+    return int(detail.split(f"{key}=")[1].split()[0])
+
+
+def test_every_path_gives_the_certified_optimum(daqp: Mpc) -> None:
+    # A closed loop through the unconstrained shortcut and the active-set solver, with
+    # the active set carried from step to step in the memory.
+    states = closed_loop_states(daqp, staircase_reference_at, np.zeros((6, 2)), 160)
     memory = None
-    paths: set[str] = set()
+    constrained_steps = iterations = 0
     for t, x, ref in states:
         st = daqp.step(t, x, ref, memory)
         memory = st.memory
         assert st.status == "optimal"
-        if st.detail == "unconstrained optimum":
-            paths.add("unconstrained")
-        else:
-            certified = int(st.detail.split("certified=")[1].split()[0])
-            solved = int(st.detail.split("daqp=")[1].split()[0])
-            paths.update(["certified"] * (certified > 0) + ["daqp"] * (solved > 0))
-        r = ref[1:].transpose(1, 0, 2).reshape(6, 2 * N)
-        for j in range(6):
-            ok, u_kkt = kkt_certify(x[j], r[j], st.u_sequence[:, j])
-            assert ok, f"t={t} joint {j} ({st.detail}) is not the optimum"
-            np.testing.assert_allclose(st.u_sequence[:, j], u_kkt, atol=1e-8)
-    assert paths == {"unconstrained", "certified", "daqp"}
+        if st.detail != "unconstrained optimum":
+            constrained_steps += 1
+            iterations += detail_count(st.detail, "iterations")
+            assert detail_count(st.detail, "daqp") == 0  # the C solver needs no help here
+        assert_certified(x, ref, st.u_sequence, f"t={t} ({st.detail})")
+    assert constrained_steps >= 20 and iterations > 0
+
+
+def test_daqp_solves_what_the_active_set_solver_gives_up(daqp: Mpc) -> None:
+    # With no iterations allowed, the C solver keeps only the joints whose previous active
+    # set is still optimal and hands the others to DAQP: the same certified optimum, and
+    # DAQP's active set is carried on.
+    qp, gain = daqp.qp, daqp.gain
+    no_iterations = Mpc(horizon=N, dt_s=DT, solver="daqp", weights=daqp.weights,
+                        model=daqp.model, qp=qp, gain=gain,
+                        backend=_DaqpBackend(qp, _data_maps(qp, gain), max_iterations=0))
+    states = closed_loop_states(daqp, staircase_reference_at, np.zeros((6, 2)), 60)
+    memory = None
+    by_daqp = 0
+    for t, x, ref in states:
+        st = no_iterations.step(t, x, ref, memory)
+        memory = st.memory
+        assert st.status == "optimal"
+        if st.detail != "unconstrained optimum" and detail_count(st.detail, "daqp"):
+            by_daqp += detail_count(st.detail, "daqp")
+            assert "daqp iterations=" in st.detail
+        assert_certified(x, ref, st.u_sequence, f"t={t} ({st.detail})")
+    assert by_daqp >= 10
+
+
+def test_velocity_bound_active_set_is_certified(daqp: Mpc) -> None:
+    # A 5.5 rad move is velocity-limited: predicted-state rows (not only input bounds)
+    # are in the active set, entering and leaving it as the move goes on.
+    targets = np.array([5.5, -5.5, 4.0, -3.0, 0.0, 0.0])
+    states = closed_loop_states(daqp, lambda t: hold_reference(targets), np.zeros((6, 2)), 60)
+    memory = None
+    state_rows_active = 0
+    for t, x, ref in states:
+        st = daqp.step(t, x, ref, memory)
+        memory = st.memory
+        assert st.status == "optimal"
+        assert_certified(x, ref, st.u_sequence, f"t={t} ({st.detail})")
+        if isinstance(st.memory.warm, np.ndarray):
+            state_rows_active += int(np.count_nonzero(st.memory.warm[:, N:]))
+    assert state_rows_active >= 20
+
+
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(seed=strategies.integers(0, 2**32 - 1))
+def test_random_states_and_any_warm_start_give_the_certified_optimum(daqp: Mpc, seed: int) -> None:
+    # States and references far from each other (saturation, velocity limits, both signs),
+    # and warm starts that are garbage: random flags, every row active (linearly dependent),
+    # the wrong signs. The answer must not depend on where the search starts.
+    rng = np.random.default_rng(seed)
+    x0 = np.column_stack([rng.uniform(-5.5, 5.5, 6), rng.uniform(-3.0, 3.0, 6)])
+    ref = np.zeros((N + 1, 6, 2))
+    ref[:, :, 0] = rng.uniform(-5.8, 5.8, 6) + rng.uniform(-0.5, 0.5, (N + 1, 1)) * rng.uniform(0, 1, 6)
+    cold = daqp.step(0.0, x0, ref, None)
+    if cold.status != "optimal":  # e.g. a velocity no input can bring under the bound in time
+        assert cold.status == "fallback-gain"
+        return
+    assert_certified(x0, ref, cold.u_sequence, f"seed {seed} ({cold.detail})")
+    flags = [rng.choice(np.array([0, 0, 0, 1, 3], dtype=np.intc), (6, 3 * N)),
+             np.ones((6, 3 * N), dtype=np.intc), np.full((6, 3 * N), 3, dtype=np.intc)]
+    for warm in flags:
+        st = daqp.step(0.0, x0, ref, MpcMemory(0.0, cold.u_sequence, warm))
+        assert st.status == "optimal"
+        np.testing.assert_allclose(st.u_sequence, cold.u_sequence, atol=1e-9)
+
+
+@pytest.mark.parametrize("horizon", [1, 2, 7, 60])
+def test_other_horizons_agree_with_osqp(horizon: int) -> None:
+    # Other problem sizes through the C solver (N inputs, 3N rows), against OSQP.
+    daqp_n = Mpc.build(JointModel(), DT, horizon=horizon, solver="daqp")
+    osqp_n = Mpc.build(JointModel(), DT, horizon=horizon, solver="osqp")
+    rng = np.random.default_rng(horizon)
+    memory_d = memory_o = None
+    constrained = 0
+    for k in range(15):
+        x0 = np.column_stack([rng.uniform(-4, 4, 6), rng.uniform(-1.5, 1.5, 6)])
+        ref = hold_reference(rng.uniform(-5, 5, 6), horizon=horizon)
+        sd = daqp_n.step(k * DT, x0, ref, memory_d)
+        so = osqp_n.step(k * DT, x0, ref, memory_o)
+        memory_d, memory_o = sd.memory, so.memory
+        assert sd.status == so.status == "optimal"
+        constrained += sd.detail != "unconstrained optimum"
+        np.testing.assert_allclose(so.u_sequence, sd.u_sequence, atol=1e-5)
+    assert constrained >= 10
+
+
+def test_active_set_solver_rejects_buffers_of_the_wrong_size(daqp: Mpc) -> None:
+    from nmpc_testbed.control import _active_set
+
+    n, nc = N, 3 * N
+    args = [np.eye(nc), np.zeros((6, nc)), np.zeros((6, nc), dtype=np.intc), np.zeros((6, n)),
+            np.zeros((6, nc), dtype=np.intc), np.zeros(6, dtype=np.intc)]
+    assert _active_set.solve(*args, n, 4.0, 1e-9, 1e-9, 10) == 0
+    for k, bad in [(0, np.eye(nc - 1)), (3, np.zeros((6, n - 1))),
+                   (2, np.zeros((6, nc), dtype=np.int16)), (4, np.zeros((5, nc), dtype=np.intc))]:
+        wrong = list(args)
+        wrong[k] = bad
+        with pytest.raises(ValueError, match="expected"):
+            _active_set.solve(*wrong, n, 4.0, 1e-9, 1e-9, 10)
+    with pytest.raises(ValueError, match="n must"):
+        _active_set.solve(*args, 0, 4.0, 1e-9, 1e-9, 10)
 
 
 def test_osqp_and_daqp_agree(daqp: Mpc, osqp: Mpc) -> None:
