@@ -15,6 +15,10 @@ accepted only if the result is primal feasible and its multipliers have the righ
 OSQP's; a state where neither certifies is counted and left out of the error.
 
 The floor is the unconstrained gain clipped to the bounds (what ``fallback-gain`` does).
+The "daqp backend" is the default solver: the unconstrained shortcut, then the C
+active-set solver warm-started from the memory, then DAQP for any joint it gives up on
+(see ``nmpc_testbed.control.mpc``). Nothing but the memory is carried between steps, so
+the three passes cost the same.
 """
 
 from __future__ import annotations
@@ -156,6 +160,10 @@ def exact_u0(states: list, candidates: list[list]) -> tuple[np.ndarray, int]:
     return out, uncertified
 
 
+def _detail_count(detail: str, key: str) -> int:
+    return int(detail.split(f"{key}=")[1].split()[0])
+
+
 def _stats(times_s: np.ndarray) -> tuple[float, float, float]:
     us = times_s * 1e6
     return float(np.median(us)), float(np.percentile(us, 99)), float(us.max())
@@ -178,38 +186,48 @@ def main() -> list[Goal]:
     err_daqp = float(np.max(np.abs(np.array([s.u0 for s in r_daqp])[ok] - exact[ok])))
     err_osqp = float(np.max(np.abs(np.array([s.u0 for s in r_osqp])[ok] - exact[ok])))
 
+    label_d = "daqp backend"
     print(f"{'wall time':<22}{'median us':>10}{'p99 us':>10}{'max us':>10}")
-    for label, t in (("DAQP (+ shortcuts)", t_daqp), ("OSQP", t_osqp), ("clipped gain (floor)", t_floor)):
+    for label, t in ((label_d, t_daqp), ("OSQP", t_osqp), ("clipped gain (floor)", t_floor)):
         med, p99, mx = _stats(t)
         print(f"{label:<22}{med:10.1f}{p99:10.1f}{mx:10.1f}")
     print("thread CPU time (what the step costs without other processes):")
-    for label, t in (("DAQP (+ shortcuts)", c_daqp), ("OSQP", c_osqp)):
+    for label, t in ((label_d, c_daqp), ("OSQP", c_osqp)):
         med, p99, mx = _stats(t)
         print(f"{label:<22}{med:10.1f}{p99:10.1f}{mx:10.1f}")
-    print(f"|u0 - exact| max: DAQP {err_daqp:.2e}, OSQP {err_osqp:.2e} "
+    print(f"|u0 - exact| max: daqp backend {err_daqp:.2e}, OSQP {err_osqp:.2e} "
           f"({ok.sum()} joint-steps certified, {uncertified} not)")
-    # Where DAQP's time goes: steps by how their constrained joints were solved.
+    # Where the time goes: steps by how many joints were constrained, and how many of
+    # those the active-set solver handed to DAQP.
     groups: dict[str, list[float]] = {}
+    iterations: list[int] = []
+    by_daqp = 0
     last = t_daqp[-per_pass:]
     for st, t in zip(r_daqp, last, strict=True):
         if st.detail == "unconstrained optimum":
             key = "no joint constrained"
         elif "daqp=" in st.detail:
-            n_daqp = int(st.detail.split("daqp=")[1].split()[0])
-            n_joints = int(st.detail.split("joints=")[1].split()[0])
-            key = f"{n_joints} constrained, {n_daqp} by DAQP"
+            n_daqp = _detail_count(st.detail, "daqp")
+            by_daqp += n_daqp
+            iterations.append(_detail_count(st.detail, "iterations"))
+            key = f"{_detail_count(st.detail, 'joints')} constrained, {n_daqp} by DAQP"
         else:
             key = st.status
         groups.setdefault(key, []).append(t * 1e6)
-    print("DAQP wall time per closed loop (all passes):")
+    print("daqp backend wall time per closed loop (all passes):")
     for label, part in loops.items():
         t = np.concatenate([t_daqp[p * per_pass:(p + 1) * per_pass][part] for p in range(PASSES)])
         med, p99, mx = _stats(t)
         print(f"  {label:<24} median {med:7.1f} us  p99 {p99:7.1f} us  max {mx:7.1f} us")
-    print("DAQP step time by case (last pass):")
+    print("daqp backend step time by case (last pass):")
     for key in sorted(groups):
         v = groups[key]
         print(f"  {key:<28} {len(v):5d} steps  median {np.median(v):7.1f} us  max {max(v):7.1f} us")
+    if iterations:
+        it = np.array(iterations)
+        print(f"active-set iterations per constrained step (all joints, last pass): median "
+              f"{np.median(it):.0f}, p99 {np.percentile(it, 99):.0f}, max {it.max()}; "
+              f"joints handed to DAQP: {by_daqp}")
     statuses: dict[str, int] = {}
     for st in r_daqp + r_osqp:
         statuses[st.status] = statuses.get(st.status, 0) + 1
