@@ -135,14 +135,15 @@ def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[
                 core.fault = True
                 if log is not None:
                     log.error(f"{now}: {e}")
-            cmd = core.command(now)
-            apply(cmd, now, new_tick=True)
+            # The state goes out first: everything else in the tick would only age it.
             if k % every == 0 and state is not None:
                 try:
                     sock.sendto(core.state_datagram(now, clock_ns(), state), server)
                     sent += 1
                 except OSError:
                     send_errors += 1
+            cmd = core.command(now)
+            apply(cmd, now, new_tick=True)
             if log is not None:
                 log.tick(now, time.monotonic_ns(), state, cmd)
             k += 1

@@ -102,17 +102,27 @@ class ControllerCore:
             return -1e9  # not started: every motion is at rest before its start
         return t_s + (self._base_ns - self.t0_ns) / 1e9
 
-    def on_datagram(self, data: bytes, now_ns: int, peer: object = None) -> bytes | None:
-        """Handle one datagram; return the control datagram to send back, if any."""
+    def on_datagram(self, data: bytes, now_ns: int, peer: object = None,
+                    send: Callable[[bytes], None] | None = None) -> bytes | None:
+        """Handle one datagram; return the control datagram to send back, if any.
+
+        With ``send``, the control is sent from here, before the step is logged: the
+        log is bookkeeping and need not delay the packet.
+        """
         pkt = self.decoder.decode(data, now_ns, expect=wire.Kind.STATE)
         if isinstance(pkt, wire.Rejection):
             return None
         if self.buffer.offer(pkt) is not Offer.ACCEPTED:
             return None
         self.peer = peer
-        return self._step(pkt, now_ns)
+        out, row = self._step(pkt, now_ns)
+        if send is not None:
+            send(out)
+        if self.log is not None:
+            self.log.append(*row)
+        return out
 
-    def _step(self, pkt: wire.StatePacket, now_ns: int) -> bytes:
+    def _step(self, pkt: wire.StatePacket, now_ns: int) -> tuple[bytes, tuple]:
         s = self.settings
         if pkt.echo_send_time_ns:
             t1, t2, t3 = pkt.echo_send_time_ns, pkt.echo_recv_time_ns, pkt.send_time_ns
@@ -147,12 +157,10 @@ class ControllerCore:
         # Anything sent more than a horizon plus a second before the oldest state we could
         # still be handed cannot matter any more.
         self.history.prune(t_sample - s.horizon * s.dt_s - 1.0)
-        if self.log is not None:
-            self.log.append(
-                now_ns, send_ns, pkt.sample_time_ns, (now_ns - pkt.sample_time_ns) / 1e9,
-                forward_est, step.solve_time_s * 1e6, STATUS_CODES.get(step.status, 9),
-                x_s[:, 0], x_s[:, 1], x_hat[:, 0], x_hat[:, 1], step.u0)
-        return out
+        row = (now_ns, send_ns, pkt.sample_time_ns, (now_ns - pkt.sample_time_ns) / 1e9,
+               forward_est, step.solve_time_s * 1e6, STATUS_CODES.get(step.status, 9),
+               x_s[:, 0], x_s[:, 1], x_hat[:, 0], x_hat[:, 1], step.u0)
+        return out, row
 
     def clock_report(self) -> dict:
         """What the packet timestamps say about the two clocks and the path."""

@@ -51,11 +51,13 @@ def serve(core: ControllerCore, sock: socket.socket, *,
                 break
             except OSError:
                 break
-            reply = core.on_datagram(data, clock_ns(), peer)
-            if reply is not None:
+            def send(reply: bytes, peer=peer) -> None:
+                nonlocal sent, send_errors
                 try:
                     sock.sendto(reply, peer)
                     sent += 1
                 except OSError:
                     send_errors += 1
+
+            core.on_datagram(data, clock_ns(), peer, send=send)
     return {"sent": sent, "send_errors": send_errors}
