@@ -267,6 +267,19 @@ class LocalBed:
             topo.shape(self.name, self.previous.profile)
 
 
+# A lab run writes about 300 kB per second of motion (the plant's log and the robot's
+# trace at 500 Hz, their copies and the joined trace: measured, tests/lab/
+# test_faults_disk.py). More than that, and 16 MiB, must be free when it starts: a disk
+# that fills mid-run loses the run, its meta.json included.
+RUN_BYTES_PER_S = 512 * 1024
+RUN_BYTES_MIN = 16 * 2**20
+
+
+def run_bytes(duration_s: float) -> int:
+    """The free space a lab run of ``duration_s`` asks for (see RUN_BYTES_PER_S)."""
+    return RUN_BYTES_MIN + round(RUN_BYTES_PER_S * (duration_s + TAIL_S))
+
+
 def run_case_lab(case: Case, out: Path, options: LabOptions | None = None, *,
                  progress: Callable[[float], None] | None = None) -> dict[str, Any]:
     """Run ``case`` in the lab into the run folder ``out``; return its summary row."""
@@ -281,7 +294,8 @@ def run_case_on(bed, case: Case, out: Path, *, robot: str = "mock",
     """Run ``case`` on a bed (where the bridge is: ``LocalBed``, or another host's, as
     the UML box): ``bed.meta()``, ``open(profile)`` (then ``bed.hosts`` and its ``engine``),
     ``apply(forward, backward, source)`` for schedule steps, ``counters()``, ``close()``."""
-    folder = RunFolder.create(out, {**case_meta(case, "lab"), "lab": bed.meta()}, overwrite=True)
+    folder = RunFolder.create(out, {**case_meta(case, "lab"), "lab": bed.meta()}, overwrite=True,
+                              min_free_bytes=run_bytes(case.duration_s))
     logs = folder.path / "logs"
     logs.mkdir(exist_ok=True)
     try:

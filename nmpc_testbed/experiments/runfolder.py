@@ -109,8 +109,12 @@ class RunFolder:
     meta: dict[str, Any]
 
     @classmethod
-    def create(cls, path: Path, meta: dict[str, Any], *, overwrite: bool = False) -> RunFolder:
-        """Make the folder and write meta.json (status running); fails before any motion."""
+    def create(cls, path: Path, meta: dict[str, Any], *, overwrite: bool = False,
+               min_free_bytes: int = 0) -> RunFolder:
+        """Make the folder and write meta.json (status running); fails before any motion.
+
+        ``min_free_bytes``: what the run will write; less free space is refused now, not
+        when a node's log hits a full disk mid-run (nothing could then be recorded)."""
         path = Path(path)
         if (path / "meta.json").exists() and not overwrite:
             raise RunError(f"{path}: a run folder is already there (choose another --out or "
@@ -120,8 +124,14 @@ class RunFolder:
             probe = path / ".write-probe"
             probe.write_bytes(b"x" * 4096)
             probe.unlink()
+            st = os.statvfs(path)
         except OSError as e:
             raise RunError(f"{path}: cannot write the run folder ({e.strerror or e})") from None
+        free = st.f_bavail * st.f_frsize
+        if free < min_free_bytes:
+            raise RunError(f"{path}: {free / 2**20:.1f} MiB free, the run needs about "
+                           f"{min_free_bytes / 2**20:.0f} MiB (free some space or choose "
+                           "another --out)")
         full = {"status": "running", "started_wall_time_ns": time.time_ns(),
                 "command": sys.argv, **environment(), **meta}
         rf = cls(path, full)
