@@ -271,7 +271,8 @@ class NodePort:
     expect: wire.Kind
     peer_ip: str  # where its genuine packets come from
     bridge_port: str  # the switch port its packets leave by
-    captured: deque = field(default_factory=lambda: deque(maxlen=4096))
+    # The latest genuine packets (a few seconds' worth), with their two time stamps.
+    captured: deque = field(default_factory=lambda: deque(maxlen=64))
     tally: Counter = field(default_factory=Counter)
 
 
@@ -304,7 +305,7 @@ class Capture(threading.Thread):
                             break
                         payload = _udp_payload(data, t)
                         if payload is not None and len(payload) >= wire.HEADER_BYTES:
-                            t.captured.append(payload)
+                            t.captured.append((*_stamps(payload), payload))
                         s.settimeout(0.0)
                     s.settimeout(0.05 / len(self.socks))
         except BaseException as e:  # reported by the test
@@ -353,8 +354,8 @@ class UdpFuzzer(threading.Thread):
         """Genuine packets sent 20 ms to 1.5 s ago by their own stamps (arrived, and
         not stale when resent), one, or a shuffled handful."""
         now = time.time_ns()
-        fresh = [p for p in list(t.captured)
-                 if now - max(_stamps(p)) > 20e6 and now - min(_stamps(p)) < 1.5e9]
+        fresh = [p for sample, send, p in list(t.captured)
+                 if now - max(sample, send) > 20e6 and now - min(sample, send) < 1.5e9]
         if not fresh:
             return []
         batch = self.rng.sample(fresh, min(len(fresh), self.rng.choice([1, 1, 2, 5])))
@@ -821,8 +822,10 @@ def test_the_mock_survives_and_keeps_its_stream(fuzz_run: FuzzRun) -> None:
     assert ticks["interval_max_ms"] <= MAX_TICK_GAP_S * 1e3, ticks
     assert clients.get("rtde_protocol_error", 0) >= 1, clients
     assert clients.get("rtde_dropped_slow", 0) >= 1, clients
-    assert stats["program_ends"] == {"stopScript": 1} or stats["program_ends"] == {}, \
-        stats["program_ends"]
+    # The control script ended once, when the plant shut down (stopScript, or the
+    # watchdog when the plant's last writes were more than 100 ms apart on the way out);
+    # an end mid-run would have cost the plant robot errors (checked above: none).
+    assert sum(stats["program_ends"].values()) <= 1, stats["program_ends"]
     print(f"\nmock under attack: ticks p99 {ticks['interval_p99_ms']:.3f} ms, max "
           f"{ticks['interval_max_ms']:.3f} ms; clients {clients}; rtde {stats['rtde']}; "
           f"scripts {stats['scripts']}")
