@@ -238,6 +238,7 @@ def reproduce(
     topology: str = typer.Option("two-host", "--topology", help="lab: topology of a testbed brought up."),
     engine: str = typer.Option("auto", "--engine", help="lab: auto, netem or userspace."),
     only: list[str] = typer.Option(None, "--only", help="Run only these experiments (repeat)."),
+    as_json: bool = _JSON,
 ) -> int:
     """Run every experiment of the paper and write one report with the findings checked."""
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn
@@ -268,6 +269,12 @@ def reproduce(
     finally:
         if created:
             topo.teardown(name)
+    if as_json:
+        import json
+
+        print_json({"report": str(report), "html": str(report.with_suffix(".html")),
+                    **json.loads((out / "findings.json").read_text())})
+        return 0
     typer.echo(report.read_text().split("## Findings", 1)[-1])
     typer.echo(f"report: {report} and {report.with_suffix('.html')}")
     return 0

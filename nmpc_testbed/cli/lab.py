@@ -75,6 +75,7 @@ def register(app: typer.Typer) -> None:
                                      help="Print exactly what would be made; change nothing."),
         replace: bool = typer.Option(False, "--replace",
                                      help="Take down a testbed of this name first."),
+        as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
     ) -> None:
         """Build a testbed: namespaces, veth pairs, a bridge; then apply the profile."""
         from nmpc_testbed.lab import topology as lab
@@ -84,11 +85,17 @@ def register(app: typer.Typer) -> None:
         prof = load_profile(profile)
         if dry_run:
             plan = lab.plan(topo, prof, name, engine)
+            if as_json:
+                _echo_json({"dry_run": True, "name": name, "plan": list(plan.lines)})
+                return
             typer.echo(f"dry run: testbed {name} would be made like this (nothing changed):")
             for line in plan.lines:
                 typer.echo(f"  {line}")
             return
         st = lab.build(topo, prof, name, engine, replace_existing=replace)
+        if as_json:
+            _echo_json(lab.status(st.name))
+            return
         typer.echo(f"testbed {st.name} is up ({st.engine_note})")
         _print_status(lab.status(st.name))
 
@@ -96,16 +103,25 @@ def register(app: typer.Typer) -> None:
     def down(
         name: str = _NAME,
         all_: bool = typer.Option(False, "--all", help="Every testbed that has a state file."),
+        as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
     ) -> None:
         """Remove exactly what `up` made (also after it was killed half-way)."""
+        from dataclasses import asdict
+
         from nmpc_testbed.errors import LabError
         from nmpc_testbed.lab import topology as lab
 
         reports = lab.teardown_all() if all_ else [lab.teardown(name)]
-        if all_ and not reports:
+        if as_json:
+            _echo_json([asdict(r) for r in reports])
+        elif all_ and not reports:
             typer.echo("no testbeds")
         problems = []
         for r in reports:
+            if as_json:
+                if r.warnings:
+                    problems.append(r.name)
+                continue
             if r.removed:
                 typer.echo(f"testbed {r.name}: removed {', '.join(r.removed)}")
             if r.already_gone:
@@ -143,6 +159,7 @@ def register(app: typer.Typer) -> None:
         name: str = _NAME,
         dry_run: bool = typer.Option(False, "--dry-run",
                                      help="Print exactly what would change; change nothing."),
+        as_json: bool = typer.Option(False, "--json", help="Machine-readable output."),
     ) -> None:
         """Change a running testbed's impairment in place (no moment unshaped)."""
         from nmpc_testbed.lab import topology as lab
@@ -150,11 +167,18 @@ def register(app: typer.Typer) -> None:
 
         prof = load_profile(profile)
         if dry_run:
+            lines = lab.plan_shape(name, prof)
+            if as_json:
+                _echo_json({"dry_run": True, "name": name, "plan": list(lines)})
+                return
             typer.echo(f"dry run: testbed {name} would change like this (nothing changed):")
-            for line in lab.plan_shape(name, prof):
+            for line in lines:
                 typer.echo(f"  {line}")
             return
         got = lab.shape(name, prof)
+        if as_json:
+            _echo_json({d: impairment_to_table(got[d]) for d in ("forward", "backward")})
+            return
         typer.echo(f"testbed {name}: now in force (read back):")
         for d in ("forward", "backward"):
             typer.echo(_direction_block(d, impairment_to_table(got[d])).rstrip())

@@ -56,6 +56,8 @@ def register(app: typer.Typer) -> None:
         duration: Annotated[float | None, typer.Option(
             "--duration", help="Stop after this many seconds (default: run until "
             "SIGTERM/SIGINT).")] = None,
+        as_json: Annotated[bool, typer.Option(
+            "--json", help="Print the final report (tick statistics, commands) as JSON.")] = False,
     ) -> None:
         """Run the URSim-free UR5e mock controller that the unmodified ur-rtde talks to."""
         from nmpc_testbed.robot.urmock.controller import ControllerVersion
@@ -76,6 +78,10 @@ def register(app: typer.Typer) -> None:
         config = MockConfig(address=address, q0_rad=_parse_q0(q0), trace_path=trace,
                             stats_path=stats, version=version, rt_priority=rt_priority)
         report = serve(config, duration_s=duration)
+        if as_json:
+            from nmpc_testbed.cli.common import print_json
+
+            print_json(report.to_dict())
         t = report.ticks
         typer.echo(f"urmock {address}: {t.ticks} ticks in {report.wall_time_s:.1f} s, interval "
                    f"median {t.interval_median_ms:.3f} p99 {t.interval_p99_ms:.3f} "

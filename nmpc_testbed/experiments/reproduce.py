@@ -16,13 +16,14 @@ import json
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field, replace
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
 from nmpc_testbed.experiments import catalog
 from nmpc_testbed.experiments.catalog import Case
 from nmpc_testbed.experiments.plots import plot_experiment
+from nmpc_testbed.experiments.runfolder import atomic_write_json
 from nmpc_testbed.experiments.sweep import read_summary, run_cases, write_summary
 
 SIM_PLAN = ("horizon", "multistep", "sine", "delay", "split", "loss", "delay-loss", "compensation",
@@ -330,6 +331,9 @@ def write_report(out: Path, mode: str, sections: list[Section], findings: list[F
     md.append("")
     (out / "report.md").write_text("\n".join(md))
     (out / "report.html").write_text(_html(out, mode, sections, findings))
+    atomic_write_json(out / "findings.json", {
+        "mode": mode, "findings": [asdict(f) for f in findings],
+        "experiments": {s.experiment.name: {"seconds": s.seconds, "runs": len(s.rows)} for s in sections}})
     return out / "report.md"
 
 
