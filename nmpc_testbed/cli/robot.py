@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ipaddress
+import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -77,7 +78,8 @@ def register(app: typer.Typer) -> None:
             raise MockOptionError(f"--duration {duration}: must be > 0 seconds")
         config = MockConfig(address=address, q0_rad=_parse_q0(q0), trace_path=trace,
                             stats_path=stats, version=version, rt_priority=rt_priority)
-        report = serve(config, duration_s=duration)
+        # With --json, stdout holds only the report; the ready line goes to stderr.
+        report = serve(config, duration_s=duration, out=sys.stderr if as_json else None)
         if as_json:
             from nmpc_testbed.cli.common import print_json
 
