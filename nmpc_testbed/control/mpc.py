@@ -280,7 +280,8 @@ class _DaqpBackend:
         self._qp = qp
         self._n = n
         self._gram = _constraint_gram(qp)
-        # A joint needs at most N adds; drops come on top. Past this, DAQP takes the joint.
+        # Adds and drops both count; the active set holds at most N rows. Past this limit
+        # (not reached by the tests' random far-off states either) DAQP takes the joint.
         self._max_iterations = 10 * n if max_iterations is None else max_iterations
         self._status = np.zeros(N_JOINTS, dtype=np.intc)  # scratch, read right after the call
         self._model = daqp.Model()
