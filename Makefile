@@ -51,5 +51,10 @@ bench: setup
 fuzz: setup
 	NMPC_FUZZ_CASES=100000 $(PY) -m pytest -q -m fuzz tests
 
+# One hour of a lab run: memory, tick timing and losses must not drift (benchmarks/bench_soak.py;
+# `python -m benchmarks soak` is the 10-minute version). Needs root.
+soak: setup
+	NMPC_SOAK_MINUTES=60 $(PY) -m benchmarks soak
+
 clean:
 	rm -rf $(VENV) .pytest_cache .ruff_cache runs build *.egg-info
