@@ -40,13 +40,14 @@ enum {
  * linearly dependent on the active rows. */
 #define DEPENDENT_REL 1e-11
 
-/* The inner loops are short dense vector updates: built twice on x86-64, for AVX2+FMA
- * machines and for any, and picked at load time. */
+/* The work is short dense loops: on x86-64 (GCC) solve_joint, with every helper inlined
+ * into it, is built twice, for AVX2+FMA machines and for any, and picked at load time. */
 #if defined(__x86_64__) && defined(__GNUC__) && !defined(__clang__)
 #define VECTOR_CLONES __attribute__((target_clones("arch=x86-64-v3", "default")))
 #else
 #define VECTOR_CLONES
 #endif
+#define HELPER static inline __attribute__((always_inline))
 
 typedef struct {
     const double *m;
@@ -64,7 +65,7 @@ typedef struct {
 } Work;
 
 /* y = L^-1 M[act, p]; returns M_pp - y.y (the Schur complement of the new row). */
-static double forward_row(Work *w, int p)
+HELPER double forward_row(Work *w, int p)
 {
     const int n = w->n;
     const double *mp = w->m + (size_t)p * w->nc;
@@ -82,7 +83,7 @@ static double forward_row(Work *w, int p)
 }
 
 /* d = L^-T y (so that d = M[act, act]^-1 M[act, p] after forward_row). */
-static void backward(Work *w)
+HELPER void backward(Work *w)
 {
     const int n = w->n;
     for (int i = w->m_act - 1; i >= 0; i--) {
@@ -94,7 +95,7 @@ static void backward(Work *w)
 }
 
 /* Append row p with sign s; 0 if it is (numerically) dependent on the active rows. */
-static int append_row(Work *w, int p, double s)
+HELPER int append_row(Work *w, int p, double s)
 {
     if (w->m_act >= w->n)
         return 0;
@@ -110,7 +111,7 @@ static int append_row(Work *w, int p, double s)
 }
 
 /* Remove the k-th active row and refactor what is left. */
-static void remove_row(Work *w, int k)
+HELPER void remove_row(Work *w, int k)
 {
     int keep[w->m_act];
     int count = 0;
@@ -131,7 +132,7 @@ static void remove_row(Work *w, int k)
 }
 
 /* Multipliers of the active set as equalities: M[act, act] lam = z*[act] - s bound. */
-static void solve_multipliers(Work *w, const double *zs)
+HELPER void solve_multipliers(Work *w, const double *zs)
 {
     const int n = w->n;
     for (int i = 0; i < w->m_act; i++) {
@@ -148,7 +149,7 @@ static void solve_multipliers(Work *w, const double *zs)
 }
 
 /* z = z* - M[:, act] lam[act]. */
-static void primal_from_multipliers(Work *w, const double *zs, double *z)
+HELPER void primal_from_multipliers(Work *w, const double *zs, double *z)
 {
     memcpy(z, zs, sizeof(double) * (size_t)w->nc);
     for (int i = 0; i < w->m_act; i++) {
@@ -160,7 +161,7 @@ static void primal_from_multipliers(Work *w, const double *zs, double *z)
     }
 }
 
-static int solve_joint(Work *w, const double *zs, const int *warm, double *z, int *iterations)
+VECTOR_CLONES static int solve_joint(Work *w, const double *zs, const int *warm, double *z, int *iterations)
 {
     const int nc = w->nc;
     const double c = w->bound;
@@ -279,9 +280,12 @@ static int solve_joint(Work *w, const double *zs, const int *warm, double *z, in
     }
     *iterations += it;
 
-    /* Exact multipliers and primal of the final set, then every KKT condition. */
-    solve_multipliers(w, zs);
-    primal_from_multipliers(w, zs, z);
+    /* Exact multipliers and primal of the final set (the start's are that already), then
+     * every KKT condition. */
+    if (it > 0) {
+        solve_multipliers(w, zs);
+        primal_from_multipliers(w, zs, z);
+    }
     for (int i = 0; i < w->m_act; i++)
         if (!(w->sgn[w->act[i]] * w->lam[w->act[i]] >= -w->dual_tol))
             return STATUS_INACCURATE;

@@ -437,7 +437,7 @@ class Mpc:
     """The paper's MPC for six joints. Make one with ``Mpc.build``; then call ``step``."""
 
     __slots__ = ("name", "horizon", "dt_s", "solver", "weights", "model", "qp", "gain",
-                 "_backend", "_map_t", "_zero_seq")
+                 "_backend", "_map_t", "_data", "_zero_seq")
 
     def __init__(self, *, horizon: int, dt_s: float, solver: str, weights: MpcWeights,
                  model: DiscreteModel, qp: CondensedQp, gain: UnconstrainedGain,
@@ -457,6 +457,9 @@ class Mpc:
         maps = _data_maps(qp, gain)
         scale = (qp.u_max / qp.x_bound)[:, None]
         self._map_t = np.ascontiguousarray(np.vstack([maps.u_opt, maps.x_opt * scale]).T)
+        # The step's data rows, filled in place (cheaper than a new concatenation); they
+        # never leave the step.
+        self._data = np.empty((N_JOINTS, n + 2, 2))
         self._zero_seq = np.zeros((n, N_JOINTS))
         self._zero_seq.flags.writeable = False
 
@@ -507,8 +510,10 @@ class Mpc:
             memory = None
         warm_in = None if memory is None else memory.warm
         # One data row per joint (see _DataMaps): x0, r_0 .. r_N.
-        data = np.concatenate((x0[:, None, :], reference.transpose(1, 0, 2)),
-                              axis=1).reshape(N_JOINTS, 2 * n + 4)
+        rows = self._data
+        rows[:, 0] = x0
+        rows[:, 1:] = reference.transpose(1, 0, 2)
+        data = rows.reshape(N_JOINTS, 2 * n + 4)
         z = data @ self._map_t  # (6, 3N): U*, then X* scaled to the input bound
         z_abs = np.abs(z)
         z_max = z_abs.max()
@@ -553,5 +558,5 @@ class Mpc:
 
     def _result(self, u: np.ndarray, status: str, start: float, memory: Any,
                 detail: str) -> ControlStep:
-        return ControlStep(u0=u[0], u_sequence=u, status=status,
-                           solve_time_s=time.perf_counter() - start, memory=memory, detail=detail)
+        # Positional: measurably cheaper than keywords on this path (fields in their order).
+        return ControlStep(u[0], u, status, time.perf_counter() - start, memory, detail)
