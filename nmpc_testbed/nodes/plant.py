@@ -57,7 +57,6 @@ class PlantCore:
         self.watchdog_trips = 0
         self.stopped = True
         self.fault = False
-        self.forward_delays_ns: list[int] = []
         self._holds_until: int | None = None
 
     def on_datagram(self, data: bytes, now_ns: int) -> bool:
@@ -69,7 +68,6 @@ class PlantCore:
             return False
         self.last_valid_ns = now_ns
         self.echo_send_ns, self.echo_recv_ns = pkt.send_time_ns, now_ns
-        self.forward_delays_ns.append(now_ns - pkt.send_time_ns)
         return True
 
     def command(self, now_ns: int) -> Command:
