@@ -7,13 +7,15 @@ own. While it runs, every 10 s: the resident memory (VmRSS) of the mock, the pla
 the controller node and the userspace engine's consumer, and the engine's per-direction
 counters. Afterwards, from the run folder's logs:
 
-- memory: each process's RSS at the end against its RSS one minute in (after start-up);
-  goal: grows by at most 8 MiB (nothing a process keeps may grow with time: logs stream
-  to disk, buffers and histories are bounded);
+- memory: each process's RSS one minute in (after start-up), half-way and at the end;
+  goals: it grows by at most 8 MiB in all, and by at most 1 MiB over the second half
+  (nothing a process keeps may grow with time: logs stream to disk, buffers and
+  histories are bounded);
 - tick timing: the plant's ticks per minute, and the plant's and the mock's tick
   interval p50 and p99 (plant.csv, the mock's 500 Hz trace), in the motion's first
-  minute and its last; goals: the same number of ticks (within 0.1 %), the medians
-  within 0.05 ms, the p99s within 2 ms (host noise on two shared cores);
+  minute and its last (and the p99 of every minute, printed); goals: the same number
+  of ticks (within 0.1 %), the medians within 0.05 ms, the last minute's p99 at most
+  2 ms above the first's (host noise on two shared cores moves it that much);
 - dropped packets: what the engine dropped per direction over the run, against the
   profile's 5 % (within 4 sigma), and the first half against the second (within 4
   sigma of each other: no growth the profile does not explain); the nodes' own counts
@@ -43,6 +45,9 @@ MINUTES = float(os.environ.get("NMPC_SOAK_MINUTES", "10"))
 PROFILE = "paper-100-100-loss-05"
 SAMPLE_S = 10.0
 RSS_GROWTH_BOUND_MIB = 8.0
+# Start-up allocations settle within minutes; what still grows in the second half of the
+# run grows with time (a leak), whatever the total.
+RSS_SECOND_HALF_BOUND_MIB = 1.0
 TICKS_PER_MIN = 30_000  # 500 Hz
 SIGMAS = 4.0
 # The p99 of a 2 ms tick on two cores shared with other work moves by a millisecond or
@@ -172,14 +177,20 @@ def main() -> list[Goal]:
     goals: list[Goal] = []
 
     # Memory.
-    print("resident memory [MiB] (one minute in -> end; peak):")
+    print("resident memory [MiB] (one minute in -> half-way -> end; peak):")
     for role, series in sorted(sampler.rss.items()):
-        warm = [kib for t, kib in series if t >= 60.0] or [series[-1][1]]
-        growth = (warm[-1] - warm[0]) / 1024
-        print(f"  {role:<10} {warm[0] / 1024:7.1f} -> {warm[-1] / 1024:7.1f} (growth "
-              f"{growth:+.2f}; peak {max(k for _, k in series) / 1024:.1f}; {len(series)} samples)")
-        goals.append(Goal(f"soak {MINUTES:g} min: {role} RSS growth", growth, "<=",
-                          RSS_GROWTH_BOUND_MIB, "MiB"))
+        warm = [(t, kib) for t, kib in series if t >= 60.0] or [series[-1]]
+        half = min(warm, key=lambda x: abs(x[0] - (warm[0][0] + warm[-1][0]) / 2))[1]
+        growth = (warm[-1][1] - warm[0][1]) / 1024
+        second_half = (warm[-1][1] - half) / 1024
+        print(f"  {role:<10} {warm[0][1] / 1024:7.2f} -> {half / 1024:7.2f} -> "
+              f"{warm[-1][1] / 1024:7.2f} (growth {growth:+.2f}, in the second half "
+              f"{second_half:+.2f}; peak {max(k for _, k in series) / 1024:.2f}; "
+              f"{len(series)} samples)")
+        goals += [Goal(f"soak {MINUTES:g} min: {role} RSS growth", growth, "<=",
+                       RSS_GROWTH_BOUND_MIB, "MiB"),
+                  Goal(f"soak {MINUTES:g} min: {role} RSS growth, second half", second_half,
+                       "<=", RSS_SECOND_HALF_BOUND_MIB, "MiB")]
 
     # Tick timing: the motion's first full minute against its last.
     t0 = motion_t0_ns
@@ -189,7 +200,10 @@ def main() -> list[Goal]:
     first_last = {}
     for label, (t_ns, mono_ns) in (("plant", (plant["t_ns"], plant["mono_ns"])),
                                    ("mock", (mono + offset, mono))):
-        first_last[label] = [_minute_stats(t_ns, mono_ns, t0, m) for m in (0, last)]
+        minutes = [_minute_stats(t_ns, mono_ns, t0, m) for m in range(last + 1)]
+        first_last[label] = [minutes[0], minutes[-1]]
+        print(f"{label} tick interval p99 by minute [ms]: "
+              + " ".join(f"{p99:.2f}" for _, (_, p99) in minutes))
     (n_first, p_first), (n_last, p_last) = first_last["plant"]
     (_, m_first), (_, m_last) = first_last["mock"]
     print(f"minute 1 -> minute {last + 1}: plant ticks {n_first} -> {n_last}, tick interval "
@@ -200,12 +214,12 @@ def main() -> list[Goal]:
              TICKS_PER_MIN * 0.001),
         Goal(f"soak {MINUTES:g} min: plant tick p50 drift", abs(p_last[0] - p_first[0]), "<=",
              0.05, "ms"),
-        Goal(f"soak {MINUTES:g} min: plant tick p99 drift", abs(p_last[1] - p_first[1]), "<=",
-             P99_DRIFT_MS, "ms"),
+        Goal(f"soak {MINUTES:g} min: plant tick p99, last minute - first", p_last[1] - p_first[1],
+             "<=", P99_DRIFT_MS, "ms"),
         Goal(f"soak {MINUTES:g} min: mock tick p50 drift", abs(m_last[0] - m_first[0]), "<=",
              0.05, "ms"),
-        Goal(f"soak {MINUTES:g} min: mock tick p99 drift", abs(m_last[1] - m_first[1]), "<=",
-             P99_DRIFT_MS, "ms"),
+        Goal(f"soak {MINUTES:g} min: mock tick p99, last minute - first", m_last[1] - m_first[1],
+             "<=", P99_DRIFT_MS, "ms"),
     ]
 
     # Dropped packets against the profile.
