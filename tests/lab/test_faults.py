@@ -26,6 +26,10 @@ Timeline "robot" (same testbed layout):
     5.0 s   a new plant node                   it connects, and the loop resumes
     9.0 s   the mock UR SIGKILLed, 0.5 s later a new one: the plant reconnects
 
+Each timeline runs once per engine this host can run: the userspace engine here, netem
+inside the UML guest (make test-uml), and netem in the UML box (every process of the
+loop on this host, every packet through a UML guest's bridge and real netem).
+
 Stated bounds: the plant stops the robot <= 100 ms (its watchdog) after the last valid
 control it applied; the robot is at rest within its speed / 4 rad/s^2 (the stop
 deceleration) + 50 ms, never speeding up on the way; no |u| > 4 rad/s^2 in plant.csv
@@ -108,7 +112,42 @@ class Played:
         return later[0] if later else end
 
 
-Step = tuple[float, str, Callable[[LabLoop], None]]
+class Bed:
+    """Where the bridge is: a testbed on this host (``topology``), or the UML box (the
+    loop's processes on this host, every packet through a guest's bridge and netem)."""
+
+    def __init__(self, engine: str, topology: str, profile: Profile) -> None:
+        self.engine, self.name = engine, new_testbed_name()
+        self.box = None
+        if engine == BOX:
+            from nmpc_testbed.lab.umlbox import UmlBox
+
+            self.box = UmlBox(self.name, profile)
+            self.box.start()
+            self.hosts = self.box.hosts
+        else:
+            self.hosts = topo.build(load_topology(topology), profile, self.name, engine)
+
+    def apply(self, forward: Impairment, backward: Impairment) -> None:
+        if self.box is not None:
+            self.box.apply(forward, backward, source="<fault test>")
+        else:
+            topo.apply_impairments(self.name, forward, backward, source="<fault test>")
+
+    def shape(self, profile: Profile) -> None:
+        if self.box is not None:
+            self.box.shape(profile)
+        else:
+            topo.shape(self.name, profile)
+
+    def close(self) -> None:
+        if self.box is not None:
+            self.box.stop()
+        else:
+            topo.teardown(self.name)
+
+
+Step = tuple[float, str, Callable[[LabLoop, Bed], None]]
 
 
 def make_case(profile: Profile, duration_s: float) -> Case:
@@ -118,17 +157,16 @@ def make_case(profile: Profile, duration_s: float) -> Case:
 
 def play(timeline: str, engine: str, steps: list[Step], duration_s: float, out: Path,
          *, topology: str = "two-host", profile: Profile | None = None) -> Played:
-    """Bring a testbed up, run the loop, do ``steps`` (seconds after the motion's start),
-    let the nodes end on their own, stop everything and take the testbed down."""
+    """Bring a bed up, run the loop, do ``steps`` (seconds after the motion's start),
+    let the nodes end on their own, stop everything and take the bed down."""
     profile = profile or parse_profile(BASE_TABLE, "<faults base>", "faults-base")
-    name = new_testbed_name()
-    topo.build(load_topology(topology), profile, name, engine)
+    bed = Bed(engine, topology, profile)
     try:
         case = make_case(profile, duration_s)
         key = out / "key"
         wire.generate_key(key)
-        loop = LabLoop(name, case, out / "logs", key)
-        played = Played(timeline, engine, name, case, loop)
+        loop = LabLoop(bed.name, case, out / "logs", key, hosts=bed.hosts)
+        played = Played(timeline, engine, bed.name, case, loop)
         try:
             loop.start()
             played.t0_ns = loop.t0_ns
@@ -137,7 +175,7 @@ def play(timeline: str, engine: str, steps: list[Step], duration_s: float, out: 
                 if wait_s > 0:
                     time.sleep(wait_s)
                 played.events[label] = time.time_ns()
-                action(loop)
+                action(loop, bed)
             # The nodes stop by themselves at the end of the motion (plus their tail).
             deadline = time.monotonic() + duration_s + 30
             while time.monotonic() < deadline and any(
@@ -147,15 +185,30 @@ def play(timeline: str, engine: str, steps: list[Step], duration_s: float, out: 
         finally:
             played.codes = loop.stop()
     finally:
-        topo.teardown(name)
+        bed.close()
     return played
 
 
+BOX = "uml-box"
+
+
 def engines() -> list[str]:
-    return ["netem", "userspace"]
+    """netem (where the kernel has it: the UML guest), userspace (this host), and netem
+    in the UML box (this host's processes, the guest's bridge)."""
+    return ["netem", "userspace", BOX]
 
 
 def skip_unless_engine(engine: str) -> None:
+    if engine == BOX:
+        from nmpc_testbed.lab.umlbox import available
+
+        wanted = os.environ.get("NMPC_TESTBED_ENGINE")
+        if wanted:
+            pytest.skip(f"NMPC_TESTBED_ENGINE={wanted} selects only that engine")
+        ok, why = available()
+        if not ok:
+            pytest.skip(f"the UML box cannot run here: {why}")
+        return
     ok, why = engine_available(engine)
     if not ok:
         pytest.skip(why)
@@ -318,50 +371,44 @@ def check_limits_and_logs(p: Played) -> None:
 # --------------------------------------------------------------------------- actions
 
 
-def kill(name: str, n: int) -> Callable[[LabLoop], None]:
-    def act(loop: LabLoop) -> None:
+def kill(name: str, n: int) -> Callable[[LabLoop, Bed], None]:
+    def act(loop: LabLoop, bed: Bed) -> None:
         loop.kill(name, signal.SIGKILL)
 
     act.__name__ = f"kill_{name}_{n}"
     return act
 
 
-def impair(forward: Impairment | None, backward: Impairment | None
-           ) -> Callable[[LabLoop], None]:
-    def act(loop: LabLoop) -> None:
-        st = topo.load_state(loop.testbed)
-        topo.apply_impairments(loop.testbed, forward or st.forward, backward or st.backward,
-                               source="<fault test>")
+def cut(direction: str) -> Callable[[LabLoop, Bed], None]:
+    base = parse_profile(BASE_TABLE, "<faults base>")
+    lost = replace(base.direction(direction), loss=RandomLoss(1.0))
+
+    def act(loop: LabLoop, bed: Bed) -> None:
+        bed.apply(lost if direction == "forward" else base.forward,
+                  lost if direction == "backward" else base.backward)
 
     return act
 
 
-def cut(direction: str) -> Callable[[LabLoop], None]:
+def restore_base(loop: LabLoop, bed: Bed) -> None:
     base = parse_profile(BASE_TABLE, "<faults base>")
-    lost = replace(base.direction(direction), loss=RandomLoss(1.0))
-    return impair(lost if direction == "forward" else None,
-                  lost if direction == "backward" else None)
+    bed.apply(base.forward, base.backward)
 
 
-def restore_base(loop: LabLoop) -> None:
-    base = parse_profile(BASE_TABLE, "<faults base>")
-    topo.apply_impairments(loop.testbed, base.forward, base.backward, source="<fault test>")
-
-
-def kill_consumer(loop: LabLoop) -> None:
+def kill_consumer(loop: LabLoop, bed: Bed) -> None:
     from nmpc_testbed.lab.userspace import PID_FILE
 
-    pid = int((topo.engine_dir(loop.testbed) / PID_FILE).read_text())
+    pid = int((topo.engine_dir(bed.name) / PID_FILE).read_text())
     os.kill(pid, signal.SIGKILL)
     with contextlib.suppress(ChildProcessError):
         os.waitpid(pid, 0)  # it is our child (build started it): reap it
 
 
-def change_profile(loop: LabLoop) -> None:
-    topo.shape(loop.testbed, parse_profile(CHANGED_TABLE, "<changed live>", "changed"))
+def change_profile(loop: LabLoop, bed: Bed) -> None:
+    bed.shape(parse_profile(CHANGED_TABLE, "<changed live>", "changed"))
 
 
-def mock_stats(loop: LabLoop) -> None:
+def mock_stats(loop: LabLoop, bed: Bed) -> None:
     """Make the running mock write its statistics now (it would at exit, but it is
     going to be killed)."""
     stats = loop.log_dir("mock") / "robot-stats.json"
@@ -372,8 +419,8 @@ def mock_stats(loop: LabLoop) -> None:
         time.sleep(0.02)
 
 
-def start(name: str) -> Callable[[LabLoop], None]:
-    def act(loop: LabLoop) -> None:
+def start(name: str) -> Callable[[LabLoop, Bed], None]:
+    def act(loop: LabLoop, bed: Bed) -> None:
         getattr(loop, f"start_{name}")()
 
     return act
@@ -414,7 +461,9 @@ def robot_steps() -> list[Step]:
             (9.5, "mock 2 started", start("mock"))]
 
 
-@pytest.fixture(scope="module", params=engines())
+# What the robot side does depends on no engine: the UML box (which adds a minute of CI)
+# runs the network timeline only.
+@pytest.fixture(scope="module", params=[e for e in engines() if e != BOX])
 def robot(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory) -> Played:
     skip_unless_engine(request.param)
     out = tmp_path_factory.mktemp(f"faults-robot-{request.param}")
