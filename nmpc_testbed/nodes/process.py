@@ -158,7 +158,8 @@ def run_plant_node(cfg: NodeConfig, server: tuple[str, int], robot_spec: str,
     stop = _Stop()
     core = PlantCore(cfg.settings, wire.Encoder(cfg.key), cfg.decoder())
     log = PlantLog(cfg.log_dir)
-    robot = open_robot(robot_spec, watchdog_s=robot_watchdog_s or cfg.settings.watchdog_s)
+    robot = open_robot(robot_spec, watchdog_s=robot_watchdog_s or cfg.settings.watchdog_s,
+                       should_stop=stop)
     sock = bind_udp(*cfg.bind)
     notes = tune_process(cfg.rt_priority) if cfg.rt_priority else []
     start = StartTime(cfg)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 
 from nmpc_testbed.errors import RobotError
 from nmpc_testbed.robot.base import Robot
@@ -53,7 +54,10 @@ def _local_mock_address() -> str:
     raise RobotError("no free 127.0.0.x address for a mock robot (127.0.0.50-249 all taken)")
 
 
-def open_robot(spec: str, *, watchdog_s: float = 0.1) -> Robot:
+def open_robot(spec: str, *, watchdog_s: float = 0.1,
+               should_stop: Callable[[], bool] = lambda: False) -> Robot:
+    """The robot ``spec`` names, connected; ``should_stop`` ends the retries early (a node
+    told to stop while its robot is not up yet)."""
     parsed = robot_from_spec(spec)
     hz = 1.0 / watchdog_s
     if parsed.kind == "sim":
@@ -61,25 +65,26 @@ def open_robot(spec: str, *, watchdog_s: float = 0.1) -> Robot:
 
         return RealtimeSimulatedRobot()
     if parsed.kind == "ur":
-        return _connect(parsed.address, hz, MOCK_START_TIMEOUT_S)
+        return _connect(parsed.address, hz, MOCK_START_TIMEOUT_S, should_stop)
     address = _local_mock_address()
     mock = subprocess.Popen([sys.executable, "-m", "nmpc_testbed", "mock-robot", "--address", address],
                             stdout=subprocess.DEVNULL)
     try:
-        return _WithMock(_connect(address, hz, MOCK_START_TIMEOUT_S), mock)
+        return _WithMock(_connect(address, hz, MOCK_START_TIMEOUT_S, should_stop), mock)
     except BaseException:
         mock.terminate()
         mock.wait()
         raise
 
 
-def _connect(address: str, watchdog_hz: float, timeout_s: float) -> RtdeRobot:
+def _connect(address: str, watchdog_hz: float, timeout_s: float,
+             should_stop: Callable[[], bool]) -> RtdeRobot:
     """Connect, retrying while the robot (a mock just started) is not listening yet."""
     deadline = time.monotonic() + timeout_s
     while True:
         try:
             return RtdeRobot(address, watchdog_hz=watchdog_hz)
         except RobotError:
-            if time.monotonic() > deadline:
+            if time.monotonic() > deadline or should_stop():
                 raise
             time.sleep(0.1)

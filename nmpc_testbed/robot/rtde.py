@@ -16,6 +16,12 @@ every call until the link is back; reconnection is tried at most every
 anything else and ``status().reconnects`` counts it. ur-rtde objects of a dead connection
 are kept until ``close``: their destructors block for about 0.5 s holding the GIL.
 
+Commands that wait for the robot's acknowledgement (speedStop, stopScript, reuploadScript)
+wait without a limit inside ur-rtde: a robot that vanishes mid-call leaves it polling a
+script state that never changes (seen: a plant node stuck in speedStop for good after its
+mock was killed). They run on a helper thread with a deadline (the bindings release the
+GIL); one that misses it counts as a lost connection and is abandoned with it.
+
 ur-rtde's camelCase stays in this module.
 """
 
@@ -27,6 +33,7 @@ import ipaddress
 import math
 import re
 import socket
+import threading
 import time
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -44,6 +51,7 @@ DEFAULT_STOP_DECEL_RAD_S2 = 10.0
 READ_RETRIES = 3
 RECONNECT_PROBE_S = 0.25
 SCRIPT_START_TIMEOUT_S = 2.0
+COMMAND_TIMEOUT_S = 1.0  # for an acknowledged command, beyond the motion it waits for
 
 
 class RobotConnectionLost(RobotError):
@@ -202,6 +210,27 @@ class RtdeRobot:
         return RobotConnectionLost(f"robot at {self.address}: {reason}; reconnecting every "
                                    f"{self.reconnect_interval_s:g} s")
 
+    def _bounded(self, what: str, call: Any, *args: Any, timeout_s: float = COMMAND_TIMEOUT_S) -> Any:
+        """``call(*args)``, given at most ``timeout_s``; a call that does not return by
+        then (or raises) loses the connection."""
+        outcome: list[tuple[bool, Any]] = []
+
+        def target() -> None:
+            try:
+                outcome.append((True, call(*args)))
+            except BaseException as e:  # handed to the caller
+                outcome.append((False, e))
+
+        worker = threading.Thread(target=target, name=f"ur-rtde {what}", daemon=True)
+        worker.start()
+        worker.join(timeout_s)
+        if not outcome:
+            raise self._lose(f"{what} did not return within {timeout_s:g} s")
+        ok, value = outcome[0]
+        if not ok:
+            raise self._lose(f"{what} failed: {value}")
+        return value
+
     def _ensure(self) -> None:
         """Raise RobotConnectionLost unless the link and the control script are up."""
         if self._closed:
@@ -239,9 +268,9 @@ class RtdeRobot:
             # The kick writes 0 to the command register: the new script must not find
             # the last speedJ there and run it again.
             c.kickWatchdog()
-            uploaded = c.reuploadScript()
         except RuntimeError:
-            uploaded = False
+            raise self._lose("kickWatchdog failed before uploading the control script again")
+        uploaded = self._bounded("reuploadScript", c.reuploadScript, timeout_s=SCRIPT_START_TIMEOUT_S)
         if not uploaded:
             raise self._lose("control script stopped and could not be uploaded again")
         # reuploadScript returns before the program runs; commands sent earlier are lost.
@@ -292,7 +321,9 @@ class RtdeRobot:
             raise self._lose("speedJ refused (connection or control script lost)")
 
     def _speed_stop(self) -> None:
-        self._control.speedStop(self.stop_decel_rad_s2)
+        # It returns once the joints stand still: from the top speed that takes pi/decel.
+        timeout = math.pi / self.stop_decel_rad_s2 + COMMAND_TIMEOUT_S
+        self._bounded("speedStop", self._control.speedStop, self.stop_decel_rad_s2, timeout_s=timeout)
         self._last_write_s = time.monotonic()
 
     def stop(self) -> None:
@@ -303,7 +334,7 @@ class RtdeRobot:
         try:
             if self._control.isConnected() and self._control.isProgramRunning():
                 self._speed_stop()
-        except RuntimeError:
+        except (RuntimeError, RobotError):
             pass
 
     def status(self) -> RtdeStatus:
@@ -323,9 +354,9 @@ class RtdeRobot:
         self.stop()
         self._closed = True
         if self._control is not None:
-            with contextlib.suppress(RuntimeError):
+            with contextlib.suppress(RuntimeError, RobotError):
                 if self._control.isConnected():
-                    self._control.stopScript()
+                    self._bounded("stopScript", self._control.stopScript)
         self._retire()
         self._dead.clear()
 

@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import math
+import os
+import signal
 import time
 from collections.abc import Callable, Iterator
 
@@ -11,6 +14,8 @@ import pytest
 from nmpc_testbed.errors import RobotError
 from nmpc_testbed.robot.base import JointState, speed_command_for_acceleration
 from nmpc_testbed.robot.rtde import (
+    COMMAND_TIMEOUT_S,
+    DEFAULT_STOP_DECEL_RAD_S2,
     RobotConnectionLost,
     RobotSpec,
     RobotSpecError,
@@ -151,6 +156,29 @@ def test_a_silent_plant_is_stopped_by_the_watchdog(mock, robot):
     wait_until(lambda: not robot.read_state().qd_rad_s.any(), 2.0, "standing still")
     robot.command_speed(np.full(6, 0.1), 5.0, 0.002)
     wait_until(lambda: np.allclose(robot.read_state().qd_rad_s, 0.1), 2.0, "moves again")
+
+
+def test_a_robot_gone_silent_mid_command_costs_stop_a_bounded_time(mock, robot):
+    """ur-rtde's speedStop waits for the robot's acknowledgement without a limit; a robot
+    that falls silent (here the mock frozen with SIGSTOP; in the kill-point tests a killed
+    mock) hung the plant node in it for good. stop() returns, the link counts as lost, and
+    close() returns too."""
+    robot.command_speed(np.full(6, 0.5), 2.0, 0.25)
+    robot.read_state()
+    os.kill(mock.pid, signal.SIGSTOP)
+    try:
+        bound_s = math.pi / DEFAULT_STOP_DECEL_RAD_S2 + COMMAND_TIMEOUT_S + 1.0
+        start = time.monotonic()
+        robot.stop()
+        assert time.monotonic() - start < bound_s, "stop() waited for a silent robot"
+        assert robot.status().losses == 1
+        with pytest.raises(RobotConnectionLost):
+            robot.read_state()
+        start = time.monotonic()
+        robot.close()
+        assert time.monotonic() - start < bound_s, "close() waited for a silent robot"
+    finally:
+        os.kill(mock.pid, signal.SIGCONT)
 
 
 def test_close_stops_the_robot_and_ends_the_script(mock):
