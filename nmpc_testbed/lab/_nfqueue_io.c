@@ -94,7 +94,7 @@ typedef struct {
     long long lead_ns, quantum_ns, poll_ns, late_ns, real_minus_mono_ns;
     long long wake_advance_ns, not_before, last_read;
     char lazy, adaptive; /* T_BOOL members */
-    int busy;
+    int busy, more;
     unsigned long long wakeups, late_releases, enobufs, parse_errors, verdict_errors;
     long long max_late_ns;
     int last_verdict_errno;
@@ -388,9 +388,11 @@ static int datagram(Io *s, const unsigned char *b, size_t n, int64_t recv_ns) {
     return 0;
 }
 
-static int drain(Io *s) {
+/* Read and handle up to ``max`` datagrams; s->more says whether more may be waiting. */
+static int drain(Io *s, int max) {
     int total = 0;
-    while (total < DRAIN_MAX) {
+    s->more = 0;
+    while (total < max) {
         for (int i = 0; i < RECV_VLEN; i++) s->msgs[i].msg_hdr.msg_flags = 0;
         int got = recvmmsg(s->fd, s->msgs, RECV_VLEN, MSG_DONTWAIT, NULL);
         if (got < 0) {
@@ -417,6 +419,7 @@ static int drain(Io *s) {
         }
         total += got;
         if (got < RECV_VLEN) break;
+        s->more = total >= max;
     }
     flush(s);
     return 0;
@@ -584,7 +587,7 @@ static PyObject *Io_handle(Io *s, PyObject *args) {
 
 static PyObject *Io_drain(Io *s, PyObject *unused) {
     if (enter(s) < 0) return NULL;
-    int r = drain(s);
+    int r = drain(s, DRAIN_MAX);
     s->last_read = mono_ns();
     s->busy = 0;
     if (r < 0) return NULL;
@@ -716,9 +719,12 @@ static PyObject *Io_run(Io *s, PyObject *args) {
         int lazy = s->lazy && s->n;
         /* Arrival times are the kernel's stamps: packets may wait in the socket (far less
          * than any delay while lazy), so reads go with the wake-ups releases need. */
-        if (lazy && now >= s->last_read + s->poll_ns / 2) {
-            if (drain(s) < 0) break;
+        if ((lazy && now >= s->last_read + s->poll_ns / 2) || s->more) {
+            /* A bounded batch, then back to releasing: reading never holds up a release
+             * for longer than one batch takes. */
+            if (drain(s, RECV_VLEN) < 0) break;
             now = s->last_read = mono_ns();
+            if (s->more) continue;
         }
         if (now >= until) { out = PyList_New(0); break; }
         int64_t wait = until - now;
@@ -748,7 +754,7 @@ static PyObject *Io_run(Io *s, PyObject *args) {
         }
         if (r == 0) continue;
         if (pfd[0].fd >= 0 && pfd[0].revents) {
-            if (drain(s) < 0) break;
+            if (drain(s, RECV_VLEN) < 0) break;
             s->last_read = mono_ns();
         }
         int any = 0;

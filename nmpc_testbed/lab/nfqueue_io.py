@@ -132,7 +132,8 @@ class PythonIo:
     """The C ``Io`` in Python: the same methods, attributes and verdict bytes."""
 
     BATCH_BYTES = 1 << 16
-    DRAIN_MAX = 256
+    DRAIN_MAX = 256  # datagrams a drain() reads at most
+    READ_BATCH = 32  # and the loop between two looks at what is due
 
     def __init__(self, fd: int, special: Callable, inject: Callable, *, lead_ns: int = 0,
                  quantum_ns: int = 0, poll_ns: int = 500_000, late_ns: int = 500_000) -> None:
@@ -160,6 +161,7 @@ class PythonIo:
         self.enobufs = self.parse_errors = self.verdict_errors = self.last_verdict_errno = 0
         self.lateness = [0] * LATENESS_BINS
         self._busy = False
+        self.more = False
 
     def __del__(self) -> None:
         # The fd belongs to the caller's socket: let go of it without closing it.
@@ -325,12 +327,13 @@ class PythonIo:
             raise RuntimeError("PythonIo re-entered from one of its callbacks")
         self._busy = True
         try:
-            self._drain()
+            self._drain(self.DRAIN_MAX)
         finally:
             self._busy = False
         self.last_read = time.monotonic_ns()
 
-    def _drain(self) -> None:
+    def _drain(self, limit: int) -> None:
+        """Read and handle up to ``limit`` datagrams; ``more`` says if more may wait."""
         recv_into = self._sock.recv_into
         buf = self.buf
         view = memoryview(buf)
@@ -338,7 +341,8 @@ class PythonIo:
         header = _NLMSG_LEN_TYPE.unpack_from
         packet_type = nq.MSG_TYPE_PACKET
         mono = time.monotonic_ns
-        for _ in range(self.DRAIN_MAX):
+        self.more = False
+        for _ in range(limit):
             try:
                 n = recv_into(buf, 0, dontwait)
             except BlockingIOError:
@@ -362,6 +366,8 @@ class PythonIo:
                 self.parse_errors += 1
                 continue
             self.handle(view[:n], mono())
+        else:
+            self.more = True
         self.flush()
 
     # -- the loop -----------------------------------------------------------------------
@@ -389,9 +395,13 @@ class PythonIo:
                 self.release(now + ahead)
                 self.not_before = now + self.quantum_ns
             lazy = self.lazy and heap
-            if lazy and now >= self.last_read + self.poll_ns // 2:
-                self._drain()
+            if (lazy and now >= self.last_read + self.poll_ns // 2) or self.more:
+                # A bounded batch, then back to releasing: reading never holds up a
+                # release for longer than one batch takes.
+                self._drain(self.READ_BATCH)
                 now = self.last_read = mono()
+                if self.more:
+                    continue
             if now >= until_ns:
                 return []
             wait = until_ns - now
@@ -417,7 +427,7 @@ class PythonIo:
             out = []
             for r in ready:
                 if r == fd:
-                    self._drain()
+                    self._drain(self.READ_BATCH)
                     self.last_read = mono()
                 else:
                     out.append(r)
