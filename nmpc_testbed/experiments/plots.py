@@ -130,8 +130,9 @@ def plot_experiment(exp_dir: Path, out: Path | None = None) -> Path:
             for x in xs:
                 vals = np.array([r[metric] for r in rs if r[info["x_key"]] == x], dtype=float)
                 mean.append(vals.mean())
-                lo.append(vals.mean() - vals.min())
-                hi.append(vals.max() - vals.mean())
+                # max(0, .): equal values can leave a -1e-19 of rounding
+                lo.append(max(0.0, vals.mean() - vals.min()))
+                hi.append(max(0.0, vals.max() - vals.mean()))
             if any(v > 0 for v in lo + hi):
                 ax.errorbar(xs, mean, yerr=[lo, hi], marker="o", capsize=3, label=name)
             else:
