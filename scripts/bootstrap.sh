@@ -12,7 +12,7 @@ APT_PACKAGES=(iproute2 iptables nftables user-mode-linux busybox-static gcc libc
 PY=${PYTHON:-python3}
 
 stamp=.venv/.bootstrap-stamp
-want=$(cat pyproject.toml scripts/bootstrap.sh nmpc_testbed/lab/_nfqueue_io.c | sha256sum | cut -d' ' -f1)
+want=$(cat pyproject.toml scripts/bootstrap.sh nmpc_testbed/lab/_nfqueue_io.c nmpc_testbed/control/_active_set.c | sha256sum | cut -d' ' -f1)
 if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && [ -x .venv/bin/nmpc-testbed ]; then
   exit 0
 fi

@@ -623,8 +623,10 @@ def test_restarted_mock_is_reconnected_without_motion_in_between(robot: Played) 
     first = logs.first_applied_after(reconnect)
     assert first is not None and first < end, "the loop never resumed"
     assert started < first
+    # How long the new mock stood before that depends on when the plant's reconnect probe
+    # found it (tens of ms to half a second): any sample at all makes the point.
     before = tr2["t_ns"] < first
-    assert before.sum() > 50, "the new mock's trace starts after the plant resumed"
+    assert before.any(), "the new mock's trace starts after the plant resumed"
     assert np.abs(tr2["qd"][before]).max() == 0.0, "the new robot moved before the loop resumed"
     assert np.abs(tr2["qd"][tr2["t_ns"] > first]).max() > 1e-3, "the new robot never moved"
 
