@@ -20,21 +20,31 @@ _PR_SET_TIMERSLACK = 29
 DEFAULT_PRIORITY = 10
 
 
+def low_timer_slack() -> bool:
+    """Timer slack 1 ns (the default 50 us adds onto every wake-up); False if refused."""
+    try:
+        return ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
+def fifo(priority: int) -> tuple[bool, str]:
+    """SCHED_FIFO at ``priority``: (done, a note saying what happened)."""
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        return True, f"SCHED_FIFO priority {priority}"
+    except (OSError, AttributeError) as e:
+        return False, (f"SCHED_FIFO {priority} refused ({getattr(e, 'strerror', e)}); running "
+                       "at normal priority")
+
+
 def tune_process(priority: int | None = DEFAULT_PRIORITY) -> list[str]:
     """Apply what the host allows; return notes of what was done or refused."""
     notes: list[str] = []
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        if libc.prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0) == 0:
-            notes.append("timer slack 1 ns")
-    except (OSError, AttributeError):
-        pass
+    if low_timer_slack():
+        notes.append("timer slack 1 ns")
     if priority:
-        try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-            notes.append(f"SCHED_FIFO priority {priority}")
-        except (OSError, AttributeError) as e:
-            notes.append(f"SCHED_FIFO {priority} refused ({getattr(e, 'strerror', e)}); normal priority")
+        notes.append(fifo(priority)[1])
     gc.collect()
     gc.freeze()
     gc.disable()

@@ -43,7 +43,6 @@ import ctypes
 import json
 import os
 import select
-import signal
 import socket
 import struct
 import sys
@@ -51,6 +50,9 @@ import time
 from array import array
 from collections.abc import Sequence
 from pathlib import Path
+
+from nmpc_testbed.realtime import low_timer_slack
+from nmpc_testbed.stopflag import StopFlag
 
 MAGIC = b"NTPB"
 VERSION = 1
@@ -70,7 +72,6 @@ _SO_RXQ_OVFL = 40
 _SO_RCVBUFFORCE = 33
 _SO_SNDBUFFORCE = 32
 _IP_RECVTOS = 13
-_PR_SET_TIMERSLACK = 29
 _SO_ATTACH_FILTER = 26
 _SOL_PACKET = 263
 _PACKET_STATISTICS = 6
@@ -150,29 +151,13 @@ def percentiles(values: Sequence[int], qs: Sequence[float]) -> list[int]:
     return [s[min(n - 1, max(0, int(round(q / 100 * (n - 1)))))] for q in qs]
 
 
-def _low_timer_slack() -> None:
-    # The default 50 us slack would add that much to every wake-up of a pacing loop.
-    with contextlib.suppress(OSError, AttributeError):
-        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0)
 
 
-def _big_buffer(sock: socket.socket, force: int, plain: int) -> None:
+def big_buffer(sock: socket.socket, force: int, plain: int) -> None:
     try:
         sock.setsockopt(socket.SOL_SOCKET, force, _BUFFER_BYTES)
     except OSError:  # not root: the plain option, capped by net.core.*mem_max
         sock.setsockopt(socket.SOL_SOCKET, plain, _BUFFER_BYTES)
-
-
-class _Stop:
-    """SIGTERM/SIGINT set a flag the loops poll (they never block longer than 0.1 s)."""
-
-    def __init__(self) -> None:
-        self.requested = False
-        signal.signal(signal.SIGTERM, self._set)
-        signal.signal(signal.SIGINT, self._set)
-
-    def _set(self, signum, frame) -> None:
-        self.requested = True
 
 
 def _ready() -> None:
@@ -211,10 +196,10 @@ def run_sender(dst: str, port: int, direction: str, run_id: int, rate_pps: float
     ``start_ns`` None: after ``ready``, wait for a line ``start NS`` on stdin, so the
     two directions' senders start together however long each took to start up.
     """
-    _low_timer_slack()
-    stop = _Stop()
+    low_timer_slack()
+    stop = StopFlag()
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    _big_buffer(sock, _SO_SNDBUFFORCE, socket.SO_SNDBUF)
+    big_buffer(sock, _SO_SNDBUFFORCE, socket.SO_SNDBUF)
     if dscp:
         sock.setsockopt(socket.IPPROTO_IP, socket.IP_TOS, dscp << 2)
     if bind:
@@ -283,9 +268,9 @@ def run_sender(dst: str, port: int, direction: str, run_id: int, rate_pps: float
 def run_receiver(bind: str, port: int, run_id: int, out: Path) -> dict:
     """Record every probe of ``run_id`` arriving on ``bind:port`` until SIGTERM (and what
     is queued by then)."""
-    stop = _Stop()
+    stop = StopFlag()
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    _big_buffer(sock, _SO_RCVBUFFORCE, socket.SO_RCVBUF)
+    big_buffer(sock, _SO_RCVBUFFORCE, socket.SO_RCVBUF)
     sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
     sock.setsockopt(socket.SOL_SOCKET, _SO_RXQ_OVFL, 1)
     sock.setsockopt(socket.IPPROTO_IP, _IP_RECVTOS, 1)
@@ -408,7 +393,7 @@ def run_capture(ifaces: Sequence[str], ports: Sequence[int], run_id: int, out: P
     Which way a probe passed a port follows from its direction: on a two-port path a
     forward probe enters by the controller's port and leaves by the plant's.
     """
-    stop = _Stop()
+    stop = StopFlag()
     from scapy.arch.linux import L2ListenSocket  # slow import: only in this process
 
     prog = probe_filter(ports)
@@ -417,7 +402,7 @@ def run_capture(ifaces: Sequence[str], ports: Sequence[int], run_id: int, out: P
         s = L2ListenSocket(iface=name, nofilter=1)
         _attach_filter(s.ins, prog)
         # scapy's default buffer (64 KiB) overflows within milliseconds at probe rates.
-        _big_buffer(s.ins, _SO_RCVBUFFORCE, socket.SO_RCVBUF)
+        big_buffer(s.ins, _SO_RCVBUFFORCE, socket.SO_RCVBUF)
         # Anything queued before the filter was attached is not ours to count.
         s.ins.setblocking(False)
         while True:

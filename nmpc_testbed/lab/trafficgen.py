@@ -23,11 +23,9 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import ctypes
 import json
 import os
 import select
-import signal
 import socket
 import struct
 import sys
@@ -36,7 +34,9 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from nmpc_testbed.lab.probe import warm_up
+from nmpc_testbed.lab.probe import big_buffer, warm_up
+from nmpc_testbed.realtime import low_timer_slack
+from nmpc_testbed.stopflag import StopFlag
 from nmpc_testbed.traffic_model import send_offsets_s
 
 KINDS = ("udp-cbr", "udp-poisson", "udp-onoff", "tcp-bulk")
@@ -54,7 +54,6 @@ _SO_RCVBUFFORCE = 33
 _SO_SNDBUFFORCE = 32
 _IP_RECVTOS = 13
 _SO_RXQ_OVFL = 40
-_PR_SET_TIMERSLACK = 29
 _TCP_INFO = 11
 
 
@@ -64,26 +63,8 @@ _TCP_INFO = 11
 # --------------------------------------------------------------------------- processes
 
 
-def _low_timer_slack() -> None:
-    with contextlib.suppress(OSError, AttributeError):
-        ctypes.CDLL(None, use_errno=True).prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0)
 
 
-def _big_buffer(sock: socket.socket, force: int, plain: int, size: int = 8 << 20) -> None:
-    try:
-        sock.setsockopt(socket.SOL_SOCKET, force, size)
-    except OSError:
-        sock.setsockopt(socket.SOL_SOCKET, plain, size)
-
-
-class _Stop:
-    def __init__(self) -> None:
-        self.requested = False
-        signal.signal(signal.SIGTERM, self._set)
-        signal.signal(signal.SIGINT, self._set)
-
-    def _set(self, signum, frame) -> None:
-        self.requested = True
 
 
 def _write_json(path: Path, data: Mapping[str, Any]) -> None:
@@ -122,7 +103,7 @@ def _await_start(start_s: float) -> int:
     return int(line[1]) + int(start_s * 1e9)
 
 
-def _sleep_until_wall(t_ns: int, stop: _Stop) -> None:
+def _sleep_until_wall(t_ns: int, stop: StopFlag) -> None:
     while not stop.requested:
         left = t_ns - time.time_ns()
         if left <= 0:
@@ -135,10 +116,10 @@ def run_udp_generator(kind: str, dst: str, port: int, size: int, rate_pps: float
                       start_s: float, stats_path: Path, bind: str | None = None,
                       warmup_s: float = 5.0) -> None:
     """Send until SIGTERM on the schedule of ``kind``, ``start_s`` after the start word."""
-    _low_timer_slack()
-    stop = _Stop()
+    low_timer_slack()
+    stop = StopFlag()
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    _big_buffer(sock, _SO_SNDBUFFORCE, socket.SO_SNDBUF)
+    big_buffer(sock, _SO_SNDBUFFORCE, socket.SO_SNDBUF)
     if dscp:
         sock.setsockopt(socket.IPPROTO_IP, socket.IP_TOS, dscp << 2)
     if bind:
@@ -223,7 +204,7 @@ def run_tcp_generator(dst: str, port: int, rate_bit_s: float | None, dscp: int,
     The connection is made before ``ready`` (the sink listens by then), so the
     handshake is not counted in the achieved rate.
     """
-    stop = _Stop()
+    stop = StopFlag()
     sock = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     if dscp:
         sock.setsockopt(socket.IPPROTO_IP, socket.IP_TOS, dscp << 2)
@@ -283,9 +264,9 @@ def run_udp_sink(bind: str, port: int, stats_path: Path) -> None:
     behind does not count its own backlog as lost. ``drops``: datagrams its socket
     buffer had no room for (SO_RXQ_OVFL), the sink's own loss, not the network's.
     """
-    stop = _Stop()
+    stop = StopFlag()
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    _big_buffer(sock, _SO_RCVBUFFORCE, socket.SO_RCVBUF)
+    big_buffer(sock, _SO_RCVBUFFORCE, socket.SO_RCVBUF)
     sock.setsockopt(socket.IPPROTO_IP, _IP_RECVTOS, 1)
     sock.setsockopt(socket.SOL_SOCKET, _SO_RXQ_OVFL, 1)
     sock.bind((bind, port))
@@ -353,7 +334,7 @@ def run_tcp_sink(bind: str, port: int, stats_path: Path) -> None:
 
     On SIGTERM it first reads what its connections still hold, until they are empty.
     """
-    stop = _Stop()
+    stop = StopFlag()
     listener = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
     listener.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
     listener.bind((bind, port))

@@ -94,6 +94,7 @@ from nmpc_testbed.profiles import (
     MarkovLoss,
     RandomLoss,
 )
+from nmpc_testbed.realtime import fifo, low_timer_slack
 
 QUEUES = {"forward": 1, "backward": 2}
 CHAIN = "NMPC-USERSPACE"
@@ -127,7 +128,6 @@ LOG_FILE = "userspace.log"
 
 _CONSUMER_MODULE = "nmpc_testbed.lab.userspace"
 _CLONE_NEWNET = 0x40000000
-_PR_SET_TIMERSLACK = 29
 _SO_TIMESTAMPNS = 35
 
 
@@ -674,13 +674,11 @@ class Consumer:
             if libc.setns(f.fileno(), _CLONE_NEWNET) != 0:
                 raise LabError(f"setns into {self.netns!r}: {os.strerror(ctypes.get_errno())}")
         self.netns_ino = os.stat(_netns_path(self.netns)).st_ino
-        libc.prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0)
+        low_timer_slack()
         if self.realtime_priority:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.realtime_priority))
-            except OSError as e:
-                self.notes.append(f"SCHED_FIFO {self.realtime_priority} refused ({e.strerror}); "
-                                  "running at normal priority")
+            done, note = fifo(self.realtime_priority)
+            if not done:
+                self.notes.append(note)
         self._check_br_netfilter()
         # Any socket asking for RX timestamps makes the kernel stamp every packet, which
         # gives the NFQUEUE messages their arrival time.

@@ -11,7 +11,6 @@ first, then each node writes its logs (atomically) into its log folder:
 from __future__ import annotations
 
 import os
-import signal
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +20,7 @@ from nmpc_testbed import wire
 from nmpc_testbed.experiments.references import motion
 from nmpc_testbed.experiments.runfolder import atomic_write_json
 from nmpc_testbed.nodes.settings import LoopSettings, make_controller
+from nmpc_testbed.stopflag import StopFlag
 
 CONTROL_PORT = 47000
 PLANT_PORT = 47001
@@ -93,29 +93,12 @@ def _ready(cfg: NodeConfig) -> None:
         return wire.Decoder(self.key, max_age_ns=age, max_future_ns=age)
 
 
-class _Stop:
-    """Set by SIGTERM/SIGINT; the loops poll it."""
-
-    def __init__(self) -> None:
-        self.requested = False
-        self.signal: int | None = None
-        for sig in (signal.SIGTERM, signal.SIGINT):
-            signal.signal(sig, self._handler)
-
-    def _handler(self, signum: int, _frame: Any) -> None:
-        self.requested = True
-        self.signal = signum
-
-    def __call__(self) -> bool:
-        return self.requested
-
-
 def run_controller(cfg: NodeConfig) -> dict[str, Any]:
     from nmpc_testbed.nodes.controller import ControllerCore
     from nmpc_testbed.nodes.server import bind_udp, serve
     from nmpc_testbed.realtime import tune_process
 
-    stop = _Stop()
+    stop = StopFlag()
     controller = make_controller(cfg.settings)
     log_path = cfg.log_dir / "controller.csv" if cfg.log_dir else None
     core = ControllerCore(cfg.settings, controller, motion(cfg.motion), wire.Encoder(cfg.key),
@@ -155,7 +138,7 @@ def run_plant_node(cfg: NodeConfig, server: tuple[str, int], robot_spec: str,
     from nmpc_testbed.realtime import tune_process
     from nmpc_testbed.robot.connect import open_robot
 
-    stop = _Stop()
+    stop = StopFlag()
     core = PlantCore(cfg.settings, wire.Encoder(cfg.key), cfg.decoder())
     log = PlantLog(cfg.log_dir)
     robot = open_robot(robot_spec, watchdog_s=robot_watchdog_s or cfg.settings.watchdog_s,

@@ -268,8 +268,9 @@ class RtdeRobot:
             # The kick writes 0 to the command register: the new script must not find
             # the last speedJ there and run it again.
             c.kickWatchdog()
-        except RuntimeError:
-            raise self._lose("kickWatchdog failed before uploading the control script again")
+        except RuntimeError as e:
+            raise self._lose("kickWatchdog failed before uploading the control script "
+                             "again") from e
         uploaded = self._bounded("reuploadScript", c.reuploadScript, timeout_s=SCRIPT_START_TIMEOUT_S)
         if not uploaded:
             raise self._lose("control script stopped and could not be uploaded again")

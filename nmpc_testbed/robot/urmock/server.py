@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import TextIO
 
 from nmpc_testbed.errors import RobotError
+from nmpc_testbed.realtime import fifo, low_timer_slack
 from nmpc_testbed.robot.urmock.controller import TICK_S, ControllerVersion, UrController
 from nmpc_testbed.robot.urmock.dashboard import GREETING, MAX_LINE_BYTES, answer
 from nmpc_testbed.robot.urmock.script import command_name, parse_program
@@ -67,7 +68,6 @@ _DOUBLE = struct.Struct(">d")
 _U16 = struct.Struct(">H")
 _VERSION = struct.Struct(">IIII")
 _END_LINE_MAX = 16  # "\nend" plus trailing blanks: rescan this much of the old tail
-_PR_SET_TIMERSLACK = 29
 _SYS_SCHED_SETATTR = {"x86_64": 314, "aarch64": 274}.get(os.uname().machine)
 _SCHED_ATTR = struct.Struct("IIQiIQQQ")  # size, policy, flags, nice, priority, runtime, ...
 _SLICE_NS = 100_000
@@ -166,10 +166,9 @@ class MockServer:
         return where
 
     def _tune_process(self) -> None:
+        low_timer_slack()
         try:
             libc = ctypes.CDLL(None, use_errno=True)
-            # Timer slack (50 us by default) adds straight onto every wake-up: ask for 1 ns.
-            libc.prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0)
             # EEVDF (Linux >= 6.12) lets a task with a short requested slice preempt on
             # wake-up; no privilege needed. Older kernels ignore or refuse it: harmless.
             attr = ctypes.create_string_buffer(_SCHED_ATTR.pack(
@@ -181,15 +180,10 @@ class MockServer:
         asked = self.config.rt_priority
         priority = AUTO_RT_PRIORITY if asked is None else asked
         if priority > 0:
-            try:
-                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
-                self.notes.append(f"SCHED_FIFO priority {priority}")
-            except OSError as e:
-                note = (f"realtime priority {priority} refused ({e.strerror}); running at "
-                        "normal priority")
-                self.notes.append(note)
-                if asked is not None:  # asked for explicitly: say so
-                    self.log(note)
+            done, note = fifo(priority)
+            self.notes.append(note)
+            if not done and asked is not None:  # asked for explicitly: say so
+                self.log(note)
 
     # ------------------------------------------------------------------ control
     def request_stop(self) -> None:
