@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import typer
@@ -133,8 +134,9 @@ def run(
     try:
         topo.load_state(name)
     except Exception:
-        # Up once for all cases (each case shapes it to its own profile, and back).
-        topo.build(load_topology(topology), cases[0].profile, name, engine)
+        # Up once for all cases (each case shapes it to its own profile, and back, and
+        # runs its own traffic).
+        topo.build(load_topology(topology), replace(cases[0].profile, traffic=()), name, engine)
         created = True
     rows = []
     try:

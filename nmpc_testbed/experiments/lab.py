@@ -23,7 +23,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -227,6 +227,8 @@ class LocalBed:
         self.name = opt.testbed
         self.previous = None
         self.created = False
+        self.traffic = None  # the case's background traffic, while it runs
+        self.traffic_report: dict[str, Any] | None = None
 
     def meta(self) -> dict[str, Any]:
         o = self.opt
@@ -235,18 +237,28 @@ class LocalBed:
 
     def open(self, profile) -> None:
         from nmpc_testbed.lab import topology as topo
+        from nmpc_testbed.lab.traffic import start_traffic
         from nmpc_testbed.profiles import load_topology
 
         try:
             self.previous = topo.load_state(self.name)
         except LabError:
             self.previous = None
+        # The case's traffic is the run's (started here, stopped at close, reported in the
+        # run folder): a testbed that is only shaped would not start it.
+        bare = replace(profile, traffic=())
         if self.previous is None:
-            topo.build(load_topology(self.opt.topology), profile, self.name, self.opt.engine)
+            topo.build(load_topology(self.opt.topology), bare, self.name, self.opt.engine)
             self.created = True
         else:
-            topo.shape(self.name, profile)
+            topo.shape(self.name, bare)
         self.hosts = topo.load_state(self.name)
+        if profile.traffic:
+            try:
+                self.traffic = start_traffic(self.hosts, profile, label="run")
+            except BaseException:
+                self.close()  # the testbed as it was found
+                raise
 
     def apply(self, forward, backward, source: str) -> None:
         from nmpc_testbed.lab import topology as topo
@@ -261,6 +273,9 @@ class LocalBed:
     def close(self) -> None:
         from nmpc_testbed.lab import topology as topo
 
+        if self.traffic is not None:
+            handle, self.traffic = self.traffic, None
+            self.traffic_report = handle.stop().as_dict()
         if self.created and not self.opt.keep_testbed:
             topo.teardown(self.name)
         elif self.previous is not None:
@@ -303,6 +318,10 @@ def run_case_on(bed, case: Case, out: Path, *, robot: str = "mock",
     except BaseException:
         folder.finish("partial", error=f"the bed {bed.name!r} could not be brought up or shaped")
         raise
+    try:
+        at_open = bed.counters()
+    except Exception:  # counted from zero then
+        at_open = None
     # In the testbed's own folder where there is one: `down` removes it, even after a
     # runner killed before it could.
     from nmpc_testbed.lab.topology import engine_dir
@@ -364,17 +383,37 @@ def run_case_on(bed, case: Case, out: Path, *, robot: str = "mock",
             bed.close()
         except Exception as e:
             restore_error = f"could not restore {bed.name!r}: {e}"
-        row = _finish(folder, case, t0_ns, status, error, codes, counters, restore_error, bed.hosts)
+        row = _finish(folder, case, t0_ns, status, error, codes, _since(counters, at_open),
+                      restore_error, bed.hosts, getattr(bed, "traffic_report", None))
     if interrupted:
         raise KeyboardInterrupt
     return row
 
 
+def _since(now: Any, before: Any) -> Any:
+    """The engine's counters for this run: a testbed kept across runs counts them all.
+    ``held`` is a level (packets waiting now), not a count: as it is."""
+    if not isinstance(now, dict) or not isinstance(before, dict):
+        return now
+    out: dict[str, Any] = {}
+    for direction, counts in now.items():
+        old = before.get(direction)
+        if not isinstance(counts, dict) or not isinstance(old, dict):
+            out[direction] = counts
+            continue
+        out[direction] = {k: v - old.get(k, 0) if isinstance(v, int) and k != "held" else v
+                          for k, v in counts.items()}
+    return out
+
+
 def _finish(folder: RunFolder, case: Case, t0_ns: int, status: str, error: str | None,
-            codes: dict, counters: Any, restore_error: str | None, st) -> dict[str, Any]:
+            codes: dict, counters: Any, restore_error: str | None, st,
+            traffic: dict[str, Any] | None = None) -> dict[str, Any]:
     logs = folder.path / "logs"
     extra: dict[str, Any] = {"exit_codes": codes, "engine": st.engine, "engine_note": st.engine_note,
                              "engine_counters": counters}
+    if traffic is not None:
+        extra["traffic"] = traffic  # the background traffic's achieved rates
     if restore_error:
         extra["restore_error"] = restore_error
     # A node or the mock that did not end cleanly (a crash, a kill) makes the run partial,

@@ -141,24 +141,33 @@ def plot_experiment(exp_dir: Path, out: Path | None = None) -> Path:
         ax.set_ylabel(f"{'ISE' if metric == 'ise_rad2' else 'RSS'} [{unit}]")
         if len({r[info['x_key']] for r in rows}) > 1:
             ax.legend(title=" / ".join(info["series"]), fontsize=8)
-        if any(r.get("seed") is not None for r in rows) and info.get("repeats", 1) > 1:
-            title += f"  (mean of {info['repeats']} seeds, bars: min..max)"
+        seeds = {r.get("seed") for r in rows} - {None}
+        if len(seeds) > 1:
+            title += f"  (mean of {len(seeds)} seeds, bars: min..max)"
     else:
         # Time responses of every run, overlaid (the paper's Fig. 5, 6, 10), each named
         # by what differs between them.
         varying = [k for k in (rows[0] if rows else {}) if k not in ("case", "seed", "resumed")
                    and k not in _METRIC_KEYS and len({str(r.get(k)) for r in rows}) > 1]
-        first = True
+        # Repeats with other seeds: one line (the first's trace), the metric their mean.
+        groups: dict[tuple[str, ...], list[dict[str, Any]]] = {}
         for r in rows:
-            if not (exp_dir / r["case"] / "trace.csv").exists():
+            groups.setdefault(tuple(str(r.get(k)) for k in varying), []).append(r)
+        first = True
+        name = "ISE" if metric == "ise_rad2" else "RSS"
+        for rs in groups.values():
+            r = next((r for r in rs if (exp_dir / r["case"] / "trace.csv").exists()), None)
+            if r is None:
                 continue
             cols = read_csv(exp_dir / r["case"] / "trace.csv")
             if first:
                 ax.plot(cols["t_s"], cols["q_ref_rad_0"], "k--", lw=1.2, label="reference")
                 first = False
             label = ", ".join(_label(k, r[k]) for k in varying) or r["case"]
+            value = float(np.mean([x[metric] for x in rs]))
+            over = f" (mean of {len(rs)} seeds)" if len(rs) > 1 else ""
             ax.plot(cols["t_s"], cols["q_rad_0"], lw=1.2,
-                    label=f"{label}: {'ISE' if metric == 'ise_rad2' else 'RSS'} {r[metric]:.4g} {unit}")
+                    label=f"{label}: {name} {value:.4g} {unit}{over}")
         ax.set_xlabel("time [s]")
         ax.set_ylabel("joint 0 angle [rad]")
         ax.legend(fontsize=7, loc="upper right")

@@ -78,6 +78,7 @@ def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[
     state: JointState | None = None
     k = 0
     late_ticks = 0
+    reconnects = getattr(robot, "reconnects", 0)  # the adapter's count (ur-rtde robots)
     sent = send_errors = 0
     next_tick = time.monotonic_ns()
 
@@ -131,6 +132,9 @@ def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[
             try:
                 state = robot.read_state()
                 core.fault = False
+                if getattr(robot, "reconnects", 0) != reconnects:
+                    reconnects = getattr(robot, "reconnects", 0)
+                    core.robot_reconnected(now)
             except RobotError as e:
                 core.fault = True
                 if log is not None:

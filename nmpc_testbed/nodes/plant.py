@@ -58,6 +58,7 @@ class PlantCore:
         self.stopped = True
         self.fault = False
         self._holds_until: int | None = None
+        self._valid_from_ns = 0  # controls planned from earlier states are void
 
     def on_datagram(self, data: bytes, now_ns: int) -> bool:
         """Take one datagram; True if it is a new valid control (apply it now)."""
@@ -70,8 +71,18 @@ class PlantCore:
         self.echo_send_ns, self.echo_recv_ns = pkt.send_time_ns, now_ns
         return True
 
+    def robot_reconnected(self, now_ns: int) -> None:
+        """The robot link was made again (the robot stopped; it may even be another one):
+        a control planned from a state sampled before ``now_ns`` is for a robot that is not
+        there any more. Hold still until one planned from a later state arrives."""
+        self._valid_from_ns = now_ns
+
     def command(self, now_ns: int) -> Command:
         pkt = self.buffer.newest
+        if pkt is not None and pkt.sample_time_ns < self._valid_from_ns:
+            self.stopped = True
+            self._holds_until = None
+            return Command(_ZERO, True, 0)
         if pkt is None or self.last_valid_ns is None or now_ns - self.last_valid_ns > self._expire_ns:
             if not self.stopped and pkt is not None:
                 self.watchdog_trips += 1

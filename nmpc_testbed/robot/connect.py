@@ -29,6 +29,10 @@ class _WithMock:
     def stop(self) -> None:
         self._robot.stop()
 
+    @property
+    def reconnects(self) -> int:
+        return self._robot.reconnects
+
     def close(self) -> None:
         try:
             self._robot.close()

@@ -88,6 +88,34 @@ def test_run_leaves_a_testbed_it_found_as_it_was(testbed_name, any_engine, tmp_p
         topology.teardown(testbed_name)
 
 
+def test_a_cases_background_traffic_runs_with_it_on_a_testbed_found_up(testbed_name, any_engine,
+                                                                       tmp_path):
+    """The traffic experiment (Fig. 7c) on a testbed that is up already (reproduce and a
+    multi-case `run` keep one for all their cases, shaping it per case): the case starts
+    its own generators, the loop's packets queue behind their bursts at the 10 Mbit/s cap
+    (the RTT is queueing, far above the bridge's own), the run folder holds the traffic's
+    achieved rates, and no generator is left when the run ends."""
+    up = nmpc("up", "--name", testbed_name, "--profile", "none", "--engine", any_engine)
+    assert up.returncode == 0, up.stderr
+    out = tmp_path / "run"
+    try:
+        r = nmpc("run", "traffic", "-c", "mpc", "--duration", "4", "--name", testbed_name,
+                 "--robot", ROBOT, "--out", str(out), "--json", timeout=240)
+        assert r.returncode == 0, r.stdout + r.stderr
+        left = topology.status(testbed_name)["traffic"]
+        assert all(t["stopped"] and not t["leftover_pids"] for t in left.values()), left
+    finally:
+        topology.teardown(testbed_name)
+    row = json.loads(r.stdout)["rows"][0]
+    assert row["rtt_median_ms"] > 20, row
+    meta = json.loads((out / "meta.json").read_text())
+    assert meta["status"] == "complete", meta.get("error")
+    traffic = meta["traffic"]
+    assert traffic["stopped"] and not traffic["leftover_pids"]
+    assert sorted(g["name"] for g in traffic["generators"]) == ["controller-side", "plant-side"]
+    assert all(g["sent_packets"] > 1000 for g in traffic["generators"]), traffic
+
+
 def test_ctrl_c_stops_the_robot_first_and_leaves_a_partial_folder(testbed_name, any_engine, tmp_path):
     out = tmp_path / "run"
     p = subprocess.Popen([sys.executable, "-m", "nmpc_testbed", "run", "sine", "-c", "mpc",
