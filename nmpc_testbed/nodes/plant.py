@@ -58,7 +58,8 @@ class PlantCore:
         self.stopped = True
         self.fault = False
         self._holds_until: int | None = None
-        self._valid_from_ns = 0  # controls planned from earlier states are void
+        # Controls planned from states before this are void (sim clocks start below 0).
+        self._valid_from_ns: int | None = None
 
     def on_datagram(self, data: bytes, now_ns: int) -> bool:
         """Take one datagram; True if it is a new valid control (apply it now)."""
@@ -79,7 +80,7 @@ class PlantCore:
 
     def command(self, now_ns: int) -> Command:
         pkt = self.buffer.newest
-        if pkt is not None and pkt.sample_time_ns < self._valid_from_ns:
+        if pkt is not None and self._valid_from_ns is not None and pkt.sample_time_ns < self._valid_from_ns:
             self.stopped = True
             self._holds_until = None
             return Command(_ZERO, True, 0)
