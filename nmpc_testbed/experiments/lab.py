@@ -355,7 +355,9 @@ def run_case_on(bed, case: Case, out: Path, *, robot: str = "mock",
                 progress(min(1.0, max(0.0, (now - t0_ns) / 1e9 / case.duration_s)))
             for name in ("plant", "controller"):
                 p = loop.get(name)
-                if p is not None and p.poll() is not None and now < end_ns:
+                # The time after the poll: a node that ended on time ended at end_ns or
+                # later (a slow host can take long between the `now` above and here).
+                if p is not None and p.poll() is not None and time.time_ns() < end_ns:
                     raise RunError(f"the {name} node exited early (code {p.returncode}); "
                                    f"see {logs / (name + '.out')}")
             if loop.get("plant").poll() is not None and loop.get("controller").poll() is not None:
