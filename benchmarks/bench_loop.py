@@ -101,18 +101,27 @@ def run_userspace(out: Path) -> list[dict[str, np.ndarray]]:
 
     cases = _cases()
     name = "bloop"
-    results = []
     delays = {"forward": cases[0].profile.forward.delay_s,
               "backward": cases[0].profile.backward.delay_s}
     with topology.testbed(load_topology("two-host"), cases[0].profile, name, "userspace") as tb:
         _probe_alone("userspace", tb, delays)
-        for case in cases:
-            row = run_case_lab(case, out / f"userspace-{case.name}", LabOptions(testbed=name))
-            if row["status"] != "complete":
-                raise RuntimeError(f"userspace run {case.name}: {row.get('error')}")
-            configured = case.profile.forward.delay_s + case.profile.backward.delay_s
-            results.append(_parts(out / f"userspace-{case.name}", configured))
-            _show(f"userspace {case.settings.controller}", results[-1])
+        results = _run_all(cases, out, "userspace", "userspace",
+                           lambda case, folder: run_case_lab(case, folder, LabOptions(testbed=name)))
+    return results
+
+
+def _run_all(cases, out: Path, prefix: str, label: str, run,
+             what: str | None = None) -> list[dict[str, np.ndarray]]:
+    """Each case by ``run(case, folder)``; where its loop's time went, shown as it comes."""
+    results = []
+    for case in cases:
+        folder = out / f"{prefix}-{case.name}"
+        row = run(case, folder)
+        if row["status"] != "complete":
+            raise RuntimeError(f"{what or label} run {case.name}: {row.get('error')}")
+        configured = case.profile.forward.delay_s + case.profile.backward.delay_s
+        results.append(_parts(folder, configured))
+        _show(f"{label} {case.settings.controller}", results[-1])
     return results
 
 
@@ -120,18 +129,12 @@ def run_box(out: Path) -> list[dict[str, np.ndarray]]:
     from nmpc_testbed.lab.umlbox import UmlBox, run_case_box
 
     cases = _cases()
-    results = []
     with UmlBox("bloopx", cases[0].profile) as box:
         print(f"  box: {box.hosts.engine_note}; {'; '.join(box.realtime_notes)}")
         _probe_alone("netem (UML box)", box.hosts, {"forward": cases[0].profile.forward.delay_s,
                                                     "backward": cases[0].profile.backward.delay_s})
-        for case in cases:
-            row = run_case_box(case, out / f"box-{case.name}", box)
-            if row["status"] != "complete":
-                raise RuntimeError(f"UML box run {case.name}: {row.get('error')}")
-            configured = case.profile.forward.delay_s + case.profile.backward.delay_s
-            results.append(_parts(out / f"box-{case.name}", configured))
-            _show(f"netem (UML box) {case.settings.controller}", results[-1])
+        results = _run_all(cases, out, "box", "netem (UML box)",
+                           lambda case, folder: run_case_box(case, folder, box), what="UML box")
     return results
 
 

@@ -516,24 +516,40 @@ class UmlBox:
 
     def _wait_ready(self, guest: dict[str, Any]) -> dict[str, Any]:
         assert self._runner is not None and self._state is not None
-        deadline = time.monotonic() + READY_TIMEOUT_S
-        ready = self.dir / "ready.json"
-        while not ready.exists():
+
+        def record_kernel() -> None:
             if "kernel_pid" not in guest:
                 kernel = _uml_kernel(self._runner.pid)
                 if kernel:
                     guest.update(kernel_pid=kernel, kernel_start=_proc_start(kernel))
                     self._state.save()
+
+        return self._await_reply(
+            self.dir / "ready.json", READY_TIMEOUT_S, 0.05,
+            exited=lambda: f"the guest exited while starting (code {self._runner.returncode}): "
+                           f"{self.console_tail()}",
+            late=f"the guest was not ready within {READY_TIMEOUT_S:g} s",
+            failed="`up` in the guest failed", each=record_kernel, late_tail=True)
+
+    def _await_reply(self, path: Path, timeout_s: float, poll_s: float, *, exited: Any,
+                     late: str, failed: str, each: Any = None,
+                     late_tail: bool = False) -> dict[str, Any]:
+        """The guest's JSON answer at ``path``; LabError if the guest exits first (``exited()``
+        says how), none comes within ``timeout_s``, or it says it failed."""
+        assert self._runner is not None
+        deadline = time.monotonic() + timeout_s
+        while not path.exists():
+            if each is not None:
+                each()
             if self._runner.poll() is not None:
-                raise LabError(f"UML box {self.name!r}: the guest exited while starting "
-                               f"(code {self._runner.returncode}): {self.console_tail()}")
+                raise LabError(f"UML box {self.name!r}: {exited()}")
             if time.monotonic() > deadline:
-                raise LabError(f"UML box {self.name!r}: the guest was not ready within "
-                               f"{READY_TIMEOUT_S:g} s: {self.console_tail()}")
-            time.sleep(0.05)
-        reply = json.loads(ready.read_text())
+                raise LabError(f"UML box {self.name!r}: {late}"
+                               + (f": {self.console_tail()}" if late_tail else ""))
+            time.sleep(poll_s)
+        reply = json.loads(path.read_text())
         if not reply.get("ok"):
-            raise LabError(f"UML box {self.name!r}: `up` in the guest failed: {reply.get('error')}")
+            raise LabError(f"UML box {self.name!r}: {failed}: {reply.get('error')}")
         return reply
 
     def _wire(self, h: BoxHost) -> None:
@@ -623,21 +639,11 @@ class UmlBox:
         self._requests += 1
         n = self._requests
         _write_json(self.dir / f"req-{n:04d}.json", msg)
-        reply_path = self.dir / f"rep-{n:04d}.json"
-        deadline = time.monotonic() + timeout_s
-        while not reply_path.exists():
-            if self._runner.poll() is not None:
-                raise LabError(f"UML box {self.name!r}: the guest exited during {msg['op']!r}: "
-                               f"{self.console_tail()}")
-            if time.monotonic() > deadline:
-                raise LabError(f"UML box {self.name!r}: no answer to {msg['op']!r} within "
-                               f"{timeout_s:g} s")
-            time.sleep(0.01)
-        reply = json.loads(reply_path.read_text())
-        if not reply.get("ok"):
-            raise LabError(f"UML box {self.name!r}: {msg['op']} failed in the guest: "
-                           f"{reply.get('error')}")
-        return reply
+        return self._await_reply(
+            self.dir / f"rep-{n:04d}.json", timeout_s, 0.01,
+            exited=lambda: f"the guest exited during {msg['op']!r}: {self.console_tail()}",
+            late=f"no answer to {msg['op']!r} within {timeout_s:g} s",
+            failed=f"{msg['op']} failed in the guest")
 
     def shape(self, profile: Profile) -> dict[str, Any]:
         """The guest's ``topology.shape``: the profile's two impairments, in place."""
