@@ -88,10 +88,6 @@ def _ready(cfg: NodeConfig) -> None:
 
         atomic_write_bytes(cfg.ready_file, f"{os.getpid()}\n".encode())
 
-    def decoder(self) -> wire.Decoder:
-        age = round(self.max_age_s * 1e9)
-        return wire.Decoder(self.key, max_age_ns=age, max_future_ns=age)
-
 
 def run_controller(cfg: NodeConfig) -> dict[str, Any]:
     from nmpc_testbed.nodes.controller import ControllerCore
