@@ -516,6 +516,15 @@ def load_profile(name_or_path: str | Path) -> Profile:
     return parse_profile(_read_toml(path), str(path), path.stem)
 
 
+def profile_value(profile: Profile, key: str) -> Any:
+    """The value of a dotted file-form key (``forward.delay_ms``) in ``profile``; None
+    for a key outside the two directions' tables."""
+    direction, _, field = key.partition(".")
+    if direction not in DIRECTIONS or not field:
+        return None
+    return impairment_to_table(profile.direction(direction), full=True).get(field)
+
+
 def apply_overrides(profile: Profile, overrides: Mapping[str, Any]) -> Profile:
     """A new profile with dotted file-form keys set (``forward.delay_ms``: 50).
 

@@ -18,13 +18,14 @@ _EXPERIMENT = typer.Argument(..., help=f"One of: {EXPERIMENT_HELP}.")
 _CONTROLLER = typer.Option(None, "--controller", "-c",
                            help="mpc or pid (repeat for both; default: the experiment's).")
 _PROFILE = typer.Option(None, "--profile", "-p",
-                        help="Base profile (file or name in profiles/); the experiment's grid is set on top.")
+                        help="Base profile (file or name in profiles/). The experiment's sweep is set on "
+                             "top; its fixed conditions (sine's 100/100 ms) are the profile's.")
 _HORIZON = typer.Option(None, "--horizon", "-N", help="MPC horizon (default 30).")
 _COMPENSATION = typer.Option(None, "--compensation",
                              help="paper, sequence or none (default: paper for MPC, none for PID).")
 _SOLVER = typer.Option("daqp", "--solver", help="MPC solver: daqp or osqp.")
-_DT = typer.Option(50.0, "--dt-ms", help="Controller period and MPC step [ms].")
-_WATCHDOG = typer.Option(100.0, "--watchdog-ms", help="Plant watchdog [ms].")
+_DT = typer.Option(50.0, "--dt-ms", help="Controller period and MPC step, ms.")
+_WATCHDOG = typer.Option(100.0, "--watchdog-ms", help="Plant watchdog, ms.")
 _SEED = typer.Option(0, "--seed", help="Seed of the modelled channels (sim) or the first seed (repeats).")
 _REPEATS = typer.Option(None, "--repeats", help="Seeds per point (default: the experiment's).")
 _DURATION = typer.Option(None, "--duration", help="Seconds of motion (default: the motion's).")

@@ -12,7 +12,7 @@ from nmpc_testbed.cli.common import print_json
 _CONTROLLER = typer.Option("mpc", "--controller", "-c", help="mpc or pid.")
 _COMPENSATION = typer.Option(None, "--compensation",
                              help="paper, sequence or none (default: paper for MPC, none for PID).")
-_DT = typer.Option(50.0, "--dt-ms", help="Controller period and MPC step [ms] (the state rate).")
+_DT = typer.Option(50.0, "--dt-ms", help="Controller period and MPC step, ms (the state rate).")
 _KEY = typer.Option(None, "--key", help="Shared key file (make one with `nmpc-testbed keygen`).")
 _RT = typer.Option(0, "--rt-priority", min=0, max=99,
                    help="SCHED_FIFO priority for the node's loop (root; 0 = normal scheduling).")

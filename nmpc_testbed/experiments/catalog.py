@@ -2,8 +2,10 @@
 
 An experiment is a motion, a base profile, and the grid of settings the paper varied.
 Each point of the grid is a ``Case``: everything one run needs, named so its run folder
-says what it is. ``--profile`` replaces the base profile; the grid is set on top of it
-with the profile's own dotted keys (``forward.delay_ms``), exactly as ``sweep --set``.
+says what it is. The grid is set on top of the base profile with the profile's own
+dotted keys (``forward.delay_ms``), exactly as ``sweep --set``. ``--profile`` replaces
+the base profile, and then what every point sets alike (sine's 100/100 ms, the loss
+sweep's 0 ms delay) is the given profile's; only what the grid varies is the grid's.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ from typing import Any
 
 from nmpc_testbed.errors import ProfileError
 from nmpc_testbed.nodes.settings import LoopSettings, default_compensation
-from nmpc_testbed.profiles import Profile, apply_overrides, parse_profile
+from nmpc_testbed.profiles import Profile, apply_overrides, parse_profile, profile_value
 
 DURATION_S = {"sine": 30.0, "multistep": 31.0}
 
@@ -126,16 +128,19 @@ def cases(exp: Experiment, *, base_profile: Profile | None = None,
           compensation: str | None = None, horizon: int | None = None,
           seed: int = 0, repeats: int | None = None, duration_s: float | None = None) -> list[Case]:
     """Every run of an experiment. Explicit arguments narrow or override the grid."""
+    grid = exp.grid
     if base_profile is None and exp.profile:
         from nmpc_testbed.profiles import load_profile
 
         base_profile = load_profile(exp.profile)
+    elif base_profile is not None:
+        grid = _yield_to(grid, base_profile)
     profile0 = base_profile or EMPTY_PROFILE
     base = base or LoopSettings()
     out: list[Case] = []
     for ctl in controllers or exp.controllers:
-        for point in exp.grid:
-            profile = apply_overrides(profile0, point.get("set", {}))
+        for point in grid:
+            profile = apply_overrides(profile0, point["set"]) if point.get("set") else profile0
             comp = point.get("compensation") or compensation or default_compensation(ctl)
             n = point.get("horizon") or horizon or base.horizon
             settings = replace(base, controller=ctl, compensation=comp, horizon=n,
@@ -149,6 +154,31 @@ def cases(exp: Experiment, *, base_profile: Profile | None = None,
                                 duration_s=duration_s or DURATION_S[exp.motion],
                                 seed=seed + r, labels={**labels, "seed": seed + r}))
     return out
+
+
+def _yield_to(grid: tuple[dict[str, Any], ...], profile: Profile) -> tuple[dict[str, Any], ...]:
+    """The grid on top of a profile the user gave: a key every point sets alike is the
+    experiment's default condition (sine's 100/100 ms), and the profile's value wins;
+    keys the points vary are the sweep itself and stay. Labels named after a key that
+    yielded show the profile's value."""
+    keys = {k for point in grid for k in point.get("set", {})}
+    common = {k for k in keys
+              if all(k in point.get("set", {}) for point in grid)
+              and len({repr(point["set"][k]) for point in grid}) == 1}
+    out = []
+    for point in grid:
+        labels = dict(point.get("labels", {}))
+        for k in common:
+            label = k.replace(".", "_")
+            if label in labels:
+                labels[label] = _plain(profile_value(profile, k))
+        out.append({**point, "set": {k: v for k, v in point.get("set", {}).items() if k not in common},
+                    "labels": labels})
+    return tuple(out)
+
+
+def _plain(v: Any) -> Any:
+    return int(v) if isinstance(v, float) and v.is_integer() else v
 
 
 def _safe(name: str) -> str:
