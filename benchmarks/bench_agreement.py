@@ -43,8 +43,6 @@ def main() -> list[Goal]:
             profile = load_profile(profile_name)
             for case in catalog.cases(exp, base_profile=profile, duration_s=30.0,
                                       controllers=("mpc", "pid")):
-                # The sine experiment's own grid is 100/100 ms; put this profile back on.
-                case = type(case)(**{**case.__dict__, "profile": profile})
                 lab = run_case_lab(case, out / f"lab-{profile_name}-{case.name}",
                                    LabOptions(testbed=TESTBED))
                 sim = run_case_sim(case, None)
