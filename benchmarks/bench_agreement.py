@@ -9,20 +9,39 @@ UR through ur-rtde, both nodes in their namespaces, the bridge impaired as the p
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import tempfile
+from dataclasses import replace
 from pathlib import Path
 
 from benchmarks.goals import Goal
 from nmpc_testbed.experiments import catalog
 from nmpc_testbed.experiments.lab import LabOptions, run_case_lab
 from nmpc_testbed.experiments.runner import run_case_sim
-from nmpc_testbed.profiles import load_profile, load_topology
+from nmpc_testbed.profiles import apply_overrides, load_profile, load_topology
 
 CASES = [("paper-100-100", "100/100 ms"), ("split-f050-b250", "50/250 ms")]
 TOLERANCE = 0.15
 TESTBED = "nbagr"
+
+
+def _with_measured_delays(case, folder: Path, lab: dict) -> None:
+    """Not a goal, a diagnosis: the sim again with the delays the lab run measured (its
+    medians: state age at the controller; state -> control applied minus that), so the
+    share of the gap that the lab's own overhead explains is seen."""
+    loop = json.loads((folder / "metrics.json").read_text()).get("extra", {}).get("loop", {})
+    try:
+        backward = loop["backward_delay_ms"]["p50"]
+        forward = loop["state_to_applied_ms"]["p50"] - backward
+    except (KeyError, TypeError):
+        return
+    measured = apply_overrides(case.profile, {"forward.delay_ms": round(forward, 3),
+                                              "backward.delay_ms": round(backward, 3)})
+    sim = run_case_sim(replace(case, profile=measured), None)
+    print(f"    sim at the lab's measured medians (forward {forward:.2f}, backward "
+          f"{backward:.2f} ms): RSS {sim['rss_rad2']:.4g}, lab/sim {lab['rss_rad2'] / sim['rss_rad2']:.3f}")
 
 
 def main() -> list[Goal]:
@@ -54,6 +73,7 @@ def main() -> list[Goal]:
                       f"sim RSS {sim['rss_rad2']:.4g}, lab/sim {ratio:.3f}")
                 goals.append(Goal(f"agreement: {ctl} {label}, |lab/sim - 1|", abs(ratio - 1), "<=",
                                   TOLERANCE))
+                _with_measured_delays(case, out / f"lab-{profile_name}-{case.name}", lab)
     finally:
         topology.teardown(TESTBED)
         shutil.rmtree(out, ignore_errors=True)
