@@ -13,7 +13,8 @@ node) under the paper's 100/100 ms profile, MPC and PID, one sine run each:
 Goals (issue 4), per engine over both runs' controls: median <= 1 ms, p99 <= 3 ms.
 Printed too: where the time goes, from the nodes' stamps (backward: the plant's sample
 -> send and the network beyond its 100 ms; controller: state received -> control sent;
-forward: the network beyond its 100 ms and the plant's apply), the engine alone (bare
+forward: the network beyond its 100 ms and the plant's apply), the age of the robot's
+state at the plant's sample (not in the overhead: the robot's 500 Hz stream), the engine alone (bare
 UDP probes at the loop's 20 packets/s each way, ``bench_userspace.probe``, with no loop
 running), and how busy the machine was (a bare SCHED_FIFO sleeper's lateness, the
 hypervisor's steal).
@@ -47,6 +48,7 @@ def _cases():
 
 def _parts(folder: Path, configured_s: float) -> dict[str, np.ndarray]:
     """Per applied control [ms]: overhead, and its backward / controller / forward parts."""
+    from nmpc_testbed.experiments.lab import robot_state_age_ms
     from nmpc_testbed.experiments.runfolder import read_csv
 
     applied = read_csv(folder / "logs" / "plant-applied.csv")
@@ -61,10 +63,12 @@ def _parts(folder: Path, configured_s: float) -> dict[str, np.ndarray]:
     i = np.array([r[3] for r in rows], dtype=np.int64)
     recv, out = ctl["t_recv_ns"][i].astype(np.int64), ctl["t_send_ns"][i].astype(np.int64)
     half_ms = configured_s / 2 * 1e3
+    age = robot_state_age_ms(folder / "logs")
     return {"overhead": (t - based) / 1e6 - configured_s * 1e3,
             "backward": (recv - based) / 1e6 - half_ms,
             "controller": (out - recv) / 1e6,
-            "forward": (t - sent) / 1e6 - half_ms}
+            "forward": (t - sent) / 1e6 - half_ms,
+            "robot_state_age": np.array([np.nan]) if age is None else age}
 
 
 def _show(label: str, parts: dict[str, np.ndarray]) -> None:
@@ -75,6 +79,8 @@ def _show(label: str, parts: dict[str, np.ndarray]) -> None:
     print(f"  {label:<24} n {parts['overhead'].size:4d}  overhead {pct(parts['overhead'])}  "
           f"| backward {pct(parts['backward'])}  controller {pct(parts['controller'])}  "
           f"forward {pct(parts['forward'])}   (ms: median p90 p99)")
+    print(f"  {'':<24} not in the overhead: the robot's state was {pct(parts['robot_state_age'])} ms "
+          "old when the plant sampled it (its 500 Hz stream)")
 
 
 def _probe_alone(label: str, hosts, delays_s: dict[str, float]) -> None:
@@ -85,6 +91,39 @@ def _probe_alone(label: str, hosts, delays_s: dict[str, float]) -> None:
         e = np.array(r.error_ms)
         print(f"  {label:<24} engine alone, {d:<8} delay error median {np.median(e):+.3f} "
               f"p99 {np.percentile(e, 99):+.3f} max {e.max():+.3f} ms ({e.size} probes)")
+
+
+def cold_step_us(sleep_s: float = 0.05, rounds: int = 30) -> tuple[float, float]:
+    """(back to back, after ``sleep_s`` asleep): median us of one controller node step
+    (decode, PID, encode) in this process. The nodes sleep between packets; on a VM whose
+    neighbours evict the caches meanwhile, every step pays the second number, not the first."""
+    import time
+
+    from nmpc_testbed import wire
+    from nmpc_testbed.experiments.references import motion
+    from nmpc_testbed.nodes.controller import ControllerCore
+    from nmpc_testbed.nodes.settings import LoopSettings, make_controller
+
+    settings = LoopSettings(controller="pid", compensation="none")
+    key = bytes(32)
+    core = ControllerCore(settings, make_controller(settings), motion("sine"), wire.Encoder(key),
+                          wire.Decoder(key, max_age_ns=10**9, max_future_ns=10**9),
+                          t0_ns=time.time_ns(), log=False)
+    plant = wire.Encoder(key)
+    zeros = np.zeros(6)
+    out = []
+    for pause in (0.0, sleep_s):
+        took = []
+        for _ in range(rounds):
+            now = time.time_ns()
+            datagram = plant.state(sample_time_ns=now, send_time_ns=now, q_rad=zeros,
+                                   qd_rad_s=zeros, robot_time_s=0.0)
+            time.sleep(pause)
+            t = time.perf_counter_ns()
+            core.on_datagram(datagram, time.time_ns())
+            took.append((time.perf_counter_ns() - t) / 1e3)
+        out.append(float(np.median(took[5:])))
+    return out[0], out[1]
 
 
 def _engine_goals(engine: str, pooled: np.ndarray) -> list[Goal]:
@@ -145,6 +184,9 @@ def main() -> list[Goal]:
     print(f"sine, 100/100 ms, {DURATION_S:g} s per run, MPC then PID; load average "
           f"{os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs; a bare SCHED_FIFO sleeper is "
           f"late (> 0.5 ms) on {100 * machine_late_fraction():.1f} % of its wake-ups")
+    hot, cold = cold_step_us()
+    print(f"  one controller step (PID, in this process): {hot:.0f} us back to back, {cold:.0f} us "
+          f"after 50 ms asleep (what every step of a loop at 20 packets/s pays here)")
     steal0 = cpu_steal_ticks()
     out = Path(tempfile.mkdtemp(prefix="nmpc-bench-loop-"))
     goals: list[Goal] = []

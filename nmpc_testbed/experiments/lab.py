@@ -501,6 +501,30 @@ def assemble_trace(logs: Path, case: Case, t0_ns: int) -> Trace:
                  u_rad_s2=np.where(stopped[:, None], 0.0, u), stopped=stopped, control_age_s=age)
 
 
+def robot_state_age_ms(logs: Path) -> np.ndarray | None:
+    """How old the robot's state was when the plant sampled it [ms, per tick]: the
+    mock's tick that made it (its trace, CLOCK_MONOTONIC) to the plant's sample stamp.
+    The robot streams its state once per control cycle (2 ms), so this is 0-2 ms plus
+    the stream's transit, on a UR as on the mock; the loop overhead, counted from the
+    plant's sample, does not include it. None without the mock's trace."""
+    trace_file, plant_file = logs / "robot-trace.csv", logs / "plant.csv"
+    if not (trace_file.exists() and plant_file.exists()):
+        return None
+    truth, plant = read_csv(trace_file), read_csv(plant_file)
+    robot_t, made = truth["robot_time_s"], truth["mono_time_ns"]
+    read = plant["robot_time_s"]
+    ok = np.isfinite(read)
+    if robot_t.size < 2 or not ok.any():
+        return None
+    read, sampled = read[ok], plant["mono_ns"][ok]
+    i = np.clip(np.searchsorted(robot_t, read), 0, robot_t.size - 1)
+    # The tick whose robot time the plant read (the stream carries it unchanged).
+    exact = np.abs(robot_t[i] - read) < 1e-6
+    if not exact.any():
+        return None
+    return (sampled[exact] - made[i[exact]]) / 1e6
+
+
 def loop_report(logs: Path, case: Case) -> dict[str, Any]:
     """What the loop itself added, and what the network did, from the nodes' stamps.
 
@@ -516,6 +540,9 @@ def loop_report(logs: Path, case: Case) -> dict[str, Any]:
         out["overhead_ms"] = percentiles((loop_s - configured_s) * 1e3, (1, 50, 99))
         out["forward_delay_ms"] = percentiles((applied["t_ns"] - applied["send_time_ns"]) / 1e6,
                                               (1, 50, 99))
+    age = robot_state_age_ms(logs)
+    if age is not None:
+        out["robot_state_age_ms"] = percentiles(age, (1, 50, 99))
     ctl = logs / "controller.csv"
     if ctl.exists():
         c = read_csv(ctl)

@@ -122,12 +122,14 @@ def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[
                         if log is not None and not cmd.stop:
                             log.applied.append(clock_ns(), cmd.based_on_ns, core.echo_send_ns)
                 continue
-            # The tick.
+            # The tick. Both clocks at the sample: the pair joins the robot's own trace
+            # (CLOCK_MONOTONIC) to the run's time axis, so it must be one instant.
             now = clock_ns()
+            mono_now = time.monotonic_ns()
             until = until_ns()
             if until is not None and now >= until:
                 break
-            if time.monotonic_ns() - next_tick > period_ns:
+            if mono_now - next_tick > period_ns:
                 late_ticks += 1
             try:
                 state = robot.read_state()
@@ -149,7 +151,7 @@ def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[
             cmd = core.command(now)
             apply(cmd, now, new_tick=True)
             if log is not None:
-                log.tick(now, time.monotonic_ns(), state, cmd)
+                log.tick(now, mono_now, state, cmd)
             k += 1
             next_tick += period_ns
             behind = time.monotonic_ns() - next_tick
