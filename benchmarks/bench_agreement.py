@@ -29,19 +29,26 @@ TESTBED = "nbagr"
 
 def _with_measured_delays(case, folder: Path, lab: dict) -> None:
     """Not a goal, a diagnosis: the sim again with the delays the lab run measured (its
-    medians: state age at the controller; state -> control applied minus that), so the
-    share of the gap that the lab's own overhead explains is seen."""
+    medians: state age at the controller; state -> control applied minus that), then
+    also with the robot state's age at the plant's sample (the phase of the mock's and
+    the plant's 500 Hz ticks, fixed for a run) on the forward side, where, as there, no
+    compensation sees it. Shows how much of the gap the lab's own timing explains."""
     loop = json.loads((folder / "metrics.json").read_text()).get("extra", {}).get("loop", {})
     try:
         backward = loop["backward_delay_ms"]["p50"]
         forward = loop["state_to_applied_ms"]["p50"] - backward
     except (KeyError, TypeError):
         return
-    measured = apply_overrides(case.profile, {"forward.delay_ms": round(forward, 3),
-                                              "backward.delay_ms": round(backward, 3)})
-    sim = run_case_sim(replace(case, profile=measured), None)
-    print(f"    sim at the lab's measured medians (forward {forward:.2f}, backward "
-          f"{backward:.2f} ms): RSS {sim['rss_rad2']:.4g}, lab/sim {lab['rss_rad2'] / sim['rss_rad2']:.3f}")
+    age = (loop.get("robot_state_age_ms") or {}).get("p50")
+    for extra, what in ((0.0, ""), (age, f" + robot state age {age:.2f}" if age else None)):
+        if what is None:
+            continue
+        measured = apply_overrides(case.profile, {"forward.delay_ms": round(forward + extra, 3),
+                                                  "backward.delay_ms": round(backward, 3)})
+        sim = run_case_sim(replace(case, profile=measured), None)
+        print(f"    sim at the lab's measured medians (forward {forward:.2f}{what}, backward "
+              f"{backward:.2f} ms): RSS {sim['rss_rad2']:.4g}, "
+              f"lab/sim {lab['rss_rad2'] / sim['rss_rad2']:.3f}")
 
 
 def main() -> list[Goal]:
