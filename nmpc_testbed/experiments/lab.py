@@ -15,7 +15,9 @@ trace CLOCK_MONOTONIC; the plant node logs both, which joins them.
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
+import os
 import shutil
 import signal
 import subprocess
@@ -425,8 +427,9 @@ def _finish(folder: RunFolder, case: Case, t0_ns: int, status: str, error: str |
         status = "partial"
         error = "exited abnormally: " + ", ".join(f"{n} (code {c})" for n, c in failed.items())
     row: dict[str, Any] = {"case": case.name, **case.labels}
+    run_logs = RunLogs(logs)  # read once for the trace and the loop report
     try:
-        trace = assemble_trace(logs, case, t0_ns)
+        trace = assemble_trace(run_logs, case, t0_ns)
     except (OSError, ValueError, KeyError) as e:
         folder.finish("partial", error=error or f"no usable trace: {e}", **extra)
         row.update(status="partial", error=error or str(e))
@@ -435,7 +438,7 @@ def _finish(folder: RunFolder, case: Case, t0_ns: int, status: str, error: str |
     for name in ("controller.csv", "plant.csv"):
         if (logs / name).exists():
             shutil.copyfile(logs / name, folder.path / name)
-    loop = loop_report(logs, case)
+    loop = loop_report(run_logs, case)
     ref = motion(case.motion)
     metrics = score(trace, ref, extra={"loop": loop})
     folder.write_json("metrics", {**metrics.as_dict(), "counters": _node_counters(logs),
@@ -466,17 +469,44 @@ def _node_counters(logs: Path) -> dict[str, Any]:
     return out
 
 
-def assemble_trace(logs: Path, case: Case, t0_ns: int) -> Trace:
+class RunLogs:
+    """A run's log folder, each CSV in it read once however many reports use it (the
+    500 Hz ones are long: an hour's soak writes 1.8 million lines to each)."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self._tables: dict[str, dict[str, np.ndarray] | None] = {}
+
+    @classmethod
+    def of(cls, logs: Path | RunLogs) -> RunLogs:
+        return logs if isinstance(logs, RunLogs) else cls(logs)
+
+    def optional(self, name: str) -> dict[str, np.ndarray] | None:
+        """The table ``name``, or None if the run has no such file."""
+        if name not in self._tables:
+            path = self.path / name
+            self._tables[name] = read_csv(path) if path.exists() else None
+        return self._tables[name]
+
+    def table(self, name: str) -> dict[str, np.ndarray]:
+        """The table ``name``; OSError if the run has no such file."""
+        found = self.optional(name)
+        if found is None:
+            raise FileNotFoundError(errno.ENOENT, os.strerror(errno.ENOENT), str(self.path / name))
+        return found
+
+
+def assemble_trace(logs: Path | RunLogs, case: Case, t0_ns: int) -> Trace:
     """The robot's truth (the mock's trace, or the plant's own reads of a real robot),
     joined with what the plant applied, on the run's time axis."""
-    plant = read_csv(logs / "plant.csv")
+    logs = RunLogs.of(logs)
+    plant = logs.table("plant.csv")
     if plant["t_ns"].size == 0:
         raise ValueError("the plant node logged no tick")
     # realtime - monotonic on this host, from the plant's own pairs of stamps.
     offset = float(np.median(plant["t_ns"] - plant["mono_ns"]))
-    truth_file = logs / "robot-trace.csv"
-    if truth_file.exists():
-        truth = read_csv(truth_file)
+    truth = logs.optional("robot-trace.csv")
+    if truth is not None:
         t_real = truth["mono_time_ns"] + offset
         q = np.column_stack([truth[f"q_rad_{j}"] for j in range(6)])
         qd = np.column_stack([truth[f"qd_rad_s_{j}"] for j in range(6)])
@@ -501,16 +531,16 @@ def assemble_trace(logs: Path, case: Case, t0_ns: int) -> Trace:
                  u_rad_s2=np.where(stopped[:, None], 0.0, u), stopped=stopped, control_age_s=age)
 
 
-def robot_state_age_ms(logs: Path) -> np.ndarray | None:
+def robot_state_age_ms(logs: Path | RunLogs) -> np.ndarray | None:
     """How old the robot's state was when the plant sampled it [ms, per tick]: the
     mock's tick that made it (its trace, CLOCK_MONOTONIC) to the plant's sample stamp.
     The robot streams its state once per control cycle (2 ms), so this is 0-2 ms plus
     the stream's transit, on a UR as on the mock; the loop overhead, counted from the
     plant's sample, does not include it. None without the mock's trace."""
-    trace_file, plant_file = logs / "robot-trace.csv", logs / "plant.csv"
-    if not (trace_file.exists() and plant_file.exists()):
+    logs = RunLogs.of(logs)
+    truth, plant = logs.optional("robot-trace.csv"), logs.optional("plant.csv")
+    if truth is None or plant is None:
         return None
-    truth, plant = read_csv(trace_file), read_csv(plant_file)
     robot_t, made = truth["robot_time_s"], truth["mono_time_ns"]
     read = plant["robot_time_s"]
     ok = np.isfinite(read)
@@ -525,14 +555,15 @@ def robot_state_age_ms(logs: Path) -> np.ndarray | None:
     return (sampled[exact] - made[i[exact]]) / 1e6
 
 
-def loop_report(logs: Path, case: Case) -> dict[str, Any]:
+def loop_report(logs: Path | RunLogs, case: Case) -> dict[str, Any]:
     """What the loop itself added, and what the network did, from the nodes' stamps.
 
     overhead = (control applied at the plant) - (sample time of the state it came from)
                - (configured forward delay + configured backward delay)
     """
+    logs = RunLogs.of(logs)
     out: dict[str, Any] = {}
-    applied = read_csv(logs / "plant-applied.csv") if (logs / "plant-applied.csv").exists() else {}
+    applied = logs.optional("plant-applied.csv") or {}
     configured_s = case.profile.forward.delay_s + case.profile.backward.delay_s
     if applied and applied["t_ns"].size:
         loop_s = (applied["t_ns"] - applied["based_on_ns"]) / 1e9
@@ -543,12 +574,10 @@ def loop_report(logs: Path, case: Case) -> dict[str, Any]:
     age = robot_state_age_ms(logs)
     if age is not None:
         out["robot_state_age_ms"] = percentiles(age, (1, 50, 99))
-    ctl = logs / "controller.csv"
-    if ctl.exists():
-        c = read_csv(ctl)
-        if c["t_recv_ns"].size:
-            out["backward_delay_ms"] = percentiles(c["state_age_s"] * 1e3, (1, 50, 99))
-            out["solve_time_us"] = percentiles(c["solve_time_us"], (50, 99))
+    c = logs.optional("controller.csv")
+    if c is not None and c["t_recv_ns"].size:
+        out["backward_delay_ms"] = percentiles(c["state_age_s"] * 1e3, (1, 50, 99))
+        out["solve_time_us"] = percentiles(c["solve_time_us"], (50, 99))
     out["configured"] = {"forward": impairment_to_table(case.profile.forward),
                          "backward": impairment_to_table(case.profile.backward)}
     return out
