@@ -40,9 +40,8 @@ def _with_measured_delays(case, folder: Path, lab: dict) -> None:
     except (KeyError, TypeError):
         return
     age = (loop.get("robot_state_age_ms") or {}).get("p50")
-    for extra, what in ((0.0, ""), (age, f" + robot state age {age:.2f}" if age else None)):
-        if what is None:
-            continue
+    tries = [(0.0, "")] + ([(age, f" + robot state age {age:.2f}")] if age else [])
+    for extra, what in tries:
         measured = apply_overrides(case.profile, {"forward.delay_ms": round(forward + extra, 3),
                                                   "backward.delay_ms": round(backward, 3)})
         sim = run_case_sim(replace(case, profile=measured), None)

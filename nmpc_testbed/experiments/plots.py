@@ -118,6 +118,7 @@ def plot_experiment(exp_dir: Path, out: Path | None = None) -> Path:
     rows = [r for r in summary["rows"] if r.get(metric) is not None]
     skipped = len(summary["rows"]) - len(rows)
     unit = "rad²"
+    metric_name = "ISE" if metric == "ise_rad2" else "RSS"
     fig, ax = plt.subplots(figsize=(8, 5))
     title = f"{info['figure']} — {info['title']}\n{summary.get('settings_text', '')}"
     if info.get("x_key"):
@@ -138,7 +139,7 @@ def plot_experiment(exp_dir: Path, out: Path | None = None) -> Path:
             else:
                 ax.plot(xs, mean, marker="o", label=name)
         ax.set_xlabel(info["x_label"])
-        ax.set_ylabel(f"{'ISE' if metric == 'ise_rad2' else 'RSS'} [{unit}]")
+        ax.set_ylabel(f"{metric_name} [{unit}]")
         if len({r[info['x_key']] for r in rows}) > 1:
             ax.legend(title=" / ".join(info["series"]), fontsize=8)
         seeds = {r.get("seed") for r in rows} - {None}
@@ -154,7 +155,6 @@ def plot_experiment(exp_dir: Path, out: Path | None = None) -> Path:
         for r in rows:
             groups.setdefault(tuple(str(r.get(k)) for k in varying), []).append(r)
         first = True
-        name = "ISE" if metric == "ise_rad2" else "RSS"
         for rs in groups.values():
             r = next((r for r in rs if (exp_dir / r["case"] / "trace.csv").exists()), None)
             if r is None:
@@ -167,7 +167,7 @@ def plot_experiment(exp_dir: Path, out: Path | None = None) -> Path:
             value = float(np.mean([x[metric] for x in rs]))
             over = f" (mean of {len(rs)} seeds)" if len(rs) > 1 else ""
             ax.plot(cols["t_s"], cols["q_rad_0"], lw=1.2,
-                    label=f"{label}: {name} {value:.4g} {unit}{over}")
+                    label=f"{label}: {metric_name} {value:.4g} {unit}{over}")
         ax.set_xlabel("time [s]")
         ax.set_ylabel("joint 0 angle [rad]")
         ax.legend(fontsize=7, loc="upper right")
