@@ -134,8 +134,9 @@ def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[
             try:
                 state = robot.read_state()
                 core.fault = False
-                if getattr(robot, "reconnects", 0) != reconnects:
-                    reconnects = getattr(robot, "reconnects", 0)
+                seen = getattr(robot, "reconnects", 0)
+                if seen != reconnects:
+                    reconnects = seen
                     core.robot_reconnected(now)
             except RobotError as e:
                 core.fault = True
