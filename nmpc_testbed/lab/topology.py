@@ -777,8 +777,7 @@ def _teardown_locked(name: str, state_dir: Path) -> Teardown:
     traffic_warnings = stop_for_teardown(engine_dir(name, state_dir))
     path = state_path(name, state_dir)
     if not path.exists():
-        with contextlib.suppress(FileNotFoundError):
-            shutil.rmtree(engine_dir(name, state_dir))
+        _forget_files(name, state_dir)
         return Teardown(name, already_gone=(f"testbed {name} (no state file)",))
     data = _read_state(path)
     data["status"] = "removing"
@@ -808,9 +807,18 @@ def _teardown_locked(name: str, state_dir: Path) -> Teardown:
     if warnings:
         return Teardown(name, tuple(removed), tuple(gone), tuple(warnings), tuple(notes))
     path.unlink(missing_ok=True)
+    _forget_files(name, state_dir)
+    return Teardown(name, tuple(removed), tuple(gone), (), tuple(notes))
+
+
+def _forget_files(name: str, state_dir: Path) -> None:
+    """The testbed's files besides its state file: the engine's folder, and any half-
+    written state file a process killed inside ``_StateFile.save`` left (every save is
+    made under the lock the teardown holds: none is in progress)."""
     with contextlib.suppress(FileNotFoundError):
         shutil.rmtree(engine_dir(name, state_dir))
-    return Teardown(name, tuple(removed), tuple(gone), (), tuple(notes))
+    for orphan in state_dir.glob(f".{state_path(name, state_dir).name}.*.tmp"):
+        orphan.unlink(missing_ok=True)
 
 
 def _describe(obj: Mapping[str, Any]) -> str:
