@@ -39,6 +39,7 @@ from nmpc_testbed.experiments.runfolder import RunFolder, read_csv
 from nmpc_testbed.experiments.runner import _headline, case_meta, rtt_of, score
 from nmpc_testbed.nodes.process import CONTROL_PORT, PLANT_PORT, TAIL_S
 from nmpc_testbed.profiles import impairment_to_table
+from nmpc_testbed.stopflag import StopFlag
 
 # Once every node is up, the loop runs closed, holding still, this long before the
 # motion starts (as the sim's warm-up).
@@ -146,20 +147,24 @@ class LabLoop:
             *(["--robot-watchdog-ms", str(self.robot_watchdog_s * 1e3)] if self.robot_watchdog_s else []),
             "--log", str(self._next_dir("plant")), *self._common("plant")])
 
-    def start(self) -> None:
-        """Start every process, wait until all are ready, then set the motion going."""
+    def start(self, stop: Callable[[], bool] | None = None) -> None:
+        """Start every process, wait until all are ready, then set the motion going.
+        ``stop`` true (a Ctrl-C seen as a flag): KeyboardInterrupt while waiting."""
         if self.robot == "mock":
             self.start_mock()
         self.start_controller()
         self.start_plant()
-        self.wait_ready(("controller", "plant"))
+        self.wait_ready(("controller", "plant"), stop=stop)
         self.go()
 
-    def wait_ready(self, names: tuple[str, ...], timeout_s: float = READY_TIMEOUT_S) -> None:
+    def wait_ready(self, names: tuple[str, ...], timeout_s: float = READY_TIMEOUT_S,
+                   stop: Callable[[], bool] | None = None) -> None:
         deadline = time.monotonic() + timeout_s
         for name in names:
             ready = self.log_dir(name) / f"{name}.ready"
             while not ready.exists():
+                if stop is not None and stop():
+                    raise KeyboardInterrupt
                 p = self.get(name)
                 if p is not None and p.poll() is not None:
                     raise RunError(f"the {name} node exited while starting (code {p.returncode}); "
@@ -336,6 +341,10 @@ def run_case_on(bed, case: Case, out: Path, *, robot: str = "mock",
     codes: dict[str, int | None] = {}
     loop: LabLoop | None = None
     t0_ns = 0
+    # Ctrl-C (or SIGTERM) from here on is a flag the loop polls, never an exception at a
+    # random point: one raised inside Popen.poll() leaks its wait lock, and the plant's
+    # stop below would then hang for ever (seen once in CI).
+    asked = StopFlag((signal.SIGINT, signal.SIGTERM))
     try:
         from nmpc_testbed import wire
 
@@ -343,11 +352,13 @@ def run_case_on(bed, case: Case, out: Path, *, robot: str = "mock",
         wire.generate_key(key)
         loop = LabLoop(bed.name, case, logs, key, robot=robot, robot_watchdog_s=robot_watchdog_s,
                        hosts=bed.hosts)
-        loop.start()
+        loop.start(stop=asked)
         t0_ns = loop.t0_ns
         schedule = list(case.profile.schedule)
         end_ns = t0_ns + round((case.duration_s + TAIL_S) * 1e9)
         while True:
+            if asked():
+                raise KeyboardInterrupt
             now = time.time_ns()
             while schedule and now >= t0_ns + round(schedule[0].at_s * 1e9):
                 step = schedule.pop(0)
@@ -369,27 +380,32 @@ def run_case_on(bed, case: Case, out: Path, *, robot: str = "mock",
             time.sleep(0.05)
     except KeyboardInterrupt:
         interrupted = True
-        status, error = "partial", "interrupted (Ctrl-C): robot stopped first, then the rest"
+        by = "Ctrl-C" if asked.signal in (None, signal.SIGINT) else signal.Signals(asked.signal).name
+        status, error = "partial", f"interrupted ({by}): robot stopped first, then the rest"
     except BaseException as e:
         status, error = "partial", f"{type(e).__name__}: {e}"
         if not isinstance(e, Exception):
             raise
     finally:
-        # The plant first: it stops the robot before anything else goes away.
-        codes = loop.stop() if loop is not None else {}
-        shutil.rmtree(keydir, ignore_errors=True)
-        restore_error = None
         try:
-            counters = bed.counters()
-        except Exception as e:  # the folder must still be written
-            counters = {"error": str(e)}
-        try:
-            bed.close()
-        except Exception as e:
-            restore_error = f"could not restore {bed.name!r}: {e}"
-        row = _finish(folder, case, t0_ns, status, error, codes, _since(counters, at_open),
-                      restore_error, bed.hosts, getattr(bed, "traffic_report", None))
-    if interrupted:
+            # The plant first: it stops the robot before anything else goes away.
+            codes = loop.stop() if loop is not None else {}
+            shutil.rmtree(keydir, ignore_errors=True)
+            restore_error = None
+            try:
+                counters = bed.counters()
+            except Exception as e:  # the folder must still be written
+                counters = {"error": str(e)}
+            try:
+                bed.close()
+            except Exception as e:
+                restore_error = f"could not restore {bed.name!r}: {e}"
+            row = _finish(folder, case, t0_ns, status, error, codes, _since(counters, at_open),
+                          restore_error, bed.hosts, getattr(bed, "traffic_report", None))
+        finally:
+            asked.restore()
+    # A Ctrl-C while the run was being stopped and scored still ends what called it.
+    if interrupted or asked():
         raise KeyboardInterrupt
     return row
 

@@ -29,6 +29,10 @@ mount -t devpts devpts /dev/pts
 mount -t tmpfs tmpfs /dev/shm
 mount -t tmpfs tmpfs /tmp
 mount -t tmpfs tmpfs /run
+# HOME is read-only here: without a writable cache, matplotlib and fontconfig rebuild
+# theirs in every process that plots (seconds each on the guest's one slow CPU).
+export XDG_CACHE_HOME=/tmp/cache MPLCONFIGDIR=/tmp/matplotlib
+mkdir -p "$XDG_CACHE_HOME" "$MPLCONFIGDIR"
 mount -t hostfs -o "$nmpc_checkout" none "$nmpc_checkout" || {
     echo "uml guest: cannot mount $nmpc_checkout read-write" >&2
     finish 125

@@ -27,6 +27,24 @@ SLACK_MS = 10 if ROBOT == "mock" else 50
 PROCESSES = {"plant": 0, "controller": 0, **({"mock": 0} if ROBOT == "mock" else {})}
 
 
+# The UML guest's one emulated CPU sometimes cannot keep the plant's 500 Hz at all (a
+# loaded host stalls the guest for whole seconds); the run is then still checked for
+# everything but how well the arm tracked and how late the packets were. On this host a
+# normal guest run has 1-4 % of its ticks late, and one that lost the sine, more.
+GUEST_UNTIMELY = 0.10
+
+
+def _untimely(metrics: dict) -> str | None:
+    """Why a guest run's timing is not judged (the plant missed its clock), or None."""
+    plant = metrics["counters"]["plant"]
+    expected = (plant["ended_ns"] - plant["started_ns"]) / 2e6  # its 2 ms robot ticks
+    off = (plant["late_ticks"] + max(0.0, expected - plant["ticks"])) / max(expected, 1.0)
+    if ROBOT != "sim" or off <= GUEST_UNTIMELY:
+        return None
+    return (f"the guest could not keep the plant's 500 Hz ({100 * off:.0f} % of "
+            f"{expected:.0f} ticks late or missed): tracking and delays not judged")
+
+
 def _check_run_folder(folder, controller: str) -> dict:
     meta = json.loads((folder / "meta.json").read_text())
     assert meta["status"] == "complete", meta.get("error")
@@ -45,14 +63,16 @@ def _check_run_folder(folder, controller: str) -> dict:
     ctl = read_csv(folder / "controller.csv")
     assert len(ctl["t_recv_ns"]) > 0.9 * DURATION_S / 0.05  # states kept arriving
     loop = metrics["extra"]["loop"]
+    untimely = _untimely(metrics)
     # What crossed the bridge was delayed as the profile says (100 ms each way): never
     # early, and late only by what the nodes add (the UML guest adds a lot).
     for d in ("forward_delay_ms", "backward_delay_ms"):
-        assert loop[d]["p1"] >= 99.0 and loop[d]["p50"] < 100 + SLACK_MS, loop[d]
+        assert loop[d]["p1"] >= 99.0, loop[d]
+        assert untimely or loop[d]["p50"] < 100 + SLACK_MS, loop[d]
     rejected = metrics["counters"]["plant"]["rejected"]
     assert all(v == 0 for k, v in rejected.items() if not k.startswith("accepted"))
     assert (folder / "response.png").stat().st_size > 10_000
-    return {"metrics": metrics, "trace": trace}
+    return {"metrics": metrics, "trace": trace, "untimely": untimely}
 
 
 def test_run_mpc_and_pid_on_the_mock(testbed_name, any_engine, tmp_path):
@@ -65,13 +85,15 @@ def test_run_mpc_and_pid_on_the_mock(testbed_name, any_engine, tmp_path):
     assert [row["controller"] for row in rows] == ["mpc", "pid"]
     mpc = _check_run_folder(out / rows[0]["case"], "mpc")
     _check_run_folder(out / rows[1]["case"], "pid")
+    assert (out / "summary.json").exists() and (out / "sine.png").exists()
+    # The run brought the testbed up, so it took it down.
+    assert not topology.state_path(testbed_name).exists()
+    if mpc["untimely"]:
+        pytest.skip(mpc["untimely"])
     # The loop closed: the base joint followed the 1 rad sine.
     q0 = mpc["trace"]["q_rad_0"]
     assert q0.max() > 0.8 and q0.min() < -0.8
     assert mpc["metrics"]["rss_rad2"] < 0.05
-    assert (out / "summary.json").exists() and (out / "sine.png").exists()
-    # The run brought the testbed up, so it took it down.
-    assert not topology.state_path(testbed_name).exists()
 
 
 def test_run_leaves_a_testbed_it_found_as_it_was(testbed_name, any_engine, tmp_path):
@@ -128,7 +150,12 @@ def test_ctrl_c_stops_the_robot_first_and_leaves_a_partial_folder(testbed_name, 
         time.sleep(0.2)
     time.sleep(5.5)
     p.send_signal(signal.SIGINT)
-    _, err = p.communicate(timeout=120)
+    try:
+        _, err = p.communicate(timeout=120)
+    except subprocess.TimeoutExpired:
+        p.kill()  # not left for the suite's leak check to find
+        _, err = p.communicate()
+        pytest.fail(f"`run` did not end within 120 s of Ctrl-C; it printed: {err[-3000:]}")
     assert p.returncode == 130, err
     meta = json.loads((out / "meta.json").read_text())
     assert meta["status"] == "partial" and "interrupted" in meta["error"]
