@@ -5,6 +5,14 @@ a 50/250 ms split).
 Needs root (the lab part). The lab's engine is whatever ``auto`` picks here (userspace on
 this kernel; netem where sch_netem exists). Each lab run is a full ``run_case_lab``: mock
 UR through ur-rtde, both nodes in their namespaces, the bridge impaired as the profile says.
+
+What is compared: a lab run's RSS depends on one thing no run controls, the phase of the
+mock's and the plant's 500 Hz clocks, which sets how old the robot's state is when the
+plant samples it (0-2 ms, fixed for a run); under 50/250 ms the MPC's RSS moves by about
+as much as the tolerance per millisecond of it. So each case runs ``LAB_RUNS`` times in
+the lab (each a new phase), and the sim side is the mean over the phases (the sim at
+state ages spread evenly over one tick). The goal is on the ratio of the two means; each
+lab run is printed beside the sim at its own measured state age.
 """
 
 from __future__ import annotations
@@ -13,41 +21,39 @@ import json
 import os
 import shutil
 import tempfile
-from dataclasses import replace
 from pathlib import Path
+
+import numpy as np
 
 from benchmarks.goals import Goal
 from nmpc_testbed.experiments import catalog
 from nmpc_testbed.experiments.lab import LabOptions, run_case_lab
-from nmpc_testbed.experiments.runner import run_case_sim
-from nmpc_testbed.profiles import apply_overrides, load_profile, load_topology
+from nmpc_testbed.experiments.references import motion
+from nmpc_testbed.experiments.runner import score
+from nmpc_testbed.experiments.simulate import simulate
+from nmpc_testbed.profiles import load_profile, load_topology
 
 CASES = [("paper-100-100", "100/100 ms"), ("split-f050-b250", "50/250 ms")]
 TOLERANCE = 0.15
 TESTBED = "nbagr"
+LAB_RUNS = 3
+# The midpoints of four equal parts of the 2 ms tick: the mean over a uniform phase.
+PHASES_S = (0.00025, 0.00075, 0.00125, 0.00175)
 
 
-def _with_measured_delays(case, folder: Path, lab: dict) -> None:
-    """Not a goal, a diagnosis: the sim again with the delays the lab run measured (its
-    medians: state age at the controller; state -> control applied minus that), then
-    also with the robot state's age at the plant's sample (the phase of the mock's and
-    the plant's 500 Hz ticks, fixed for a run) on the forward side, where, as there, no
-    compensation sees it. Shows how much of the gap the lab's own timing explains."""
+def sim_rss(case, state_age_s: float) -> float:
+    ref = motion(case.motion)
+    result = simulate(ref, case.profile, case.settings, duration_s=case.duration_s,
+                      seed=case.seed, robot_state_age_s=state_age_s)
+    return score(result.trace, ref).rss_rad2
+
+
+def _state_age_s(folder: Path, tick_s: float) -> float | None:
+    """The run's median robot state age, within the one tick the sim can model (its
+    transit can put it a little beyond)."""
     loop = json.loads((folder / "metrics.json").read_text()).get("extra", {}).get("loop", {})
-    try:
-        backward = loop["backward_delay_ms"]["p50"]
-        forward = loop["state_to_applied_ms"]["p50"] - backward
-    except (KeyError, TypeError):
-        return
-    age = (loop.get("robot_state_age_ms") or {}).get("p50")
-    tries = [(0.0, "")] + ([(age, f" + robot state age {age:.2f}")] if age else [])
-    for extra, what in tries:
-        measured = apply_overrides(case.profile, {"forward.delay_ms": round(forward + extra, 3),
-                                                  "backward.delay_ms": round(backward, 3)})
-        sim = run_case_sim(replace(case, profile=measured), None)
-        print(f"    sim at the lab's measured medians (forward {forward:.2f}{what}, backward "
-              f"{backward:.2f} ms): RSS {sim['rss_rad2']:.4g}, "
-              f"lab/sim {lab['rss_rad2'] / sim['rss_rad2']:.3f}")
+    age_ms = (loop.get("robot_state_age_ms") or {}).get("p50")
+    return None if age_ms is None else min(max(age_ms / 1e3, 0.0), tick_s)
 
 
 def main() -> list[Goal]:
@@ -63,23 +69,33 @@ def main() -> list[Goal]:
     topology.build(load_topology("two-host"), load_profile("none"), TESTBED, "auto")
     try:
         engine = topology.load_state(TESTBED).engine
-        print(f"lab engine: {engine}")
+        print(f"lab engine: {engine}; {LAB_RUNS} lab runs per case; sim over state ages "
+              + ", ".join(f"{a * 1e3:g}" for a in PHASES_S) + " ms")
         for profile_name, label in CASES:
             profile = load_profile(profile_name)
             for case in catalog.cases(exp, base_profile=profile, duration_s=30.0,
                                       controllers=("mpc", "pid")):
-                lab = run_case_lab(case, out / f"lab-{profile_name}-{case.name}",
-                                   LabOptions(testbed=TESTBED))
-                sim = run_case_sim(case, None)
-                ratio = lab["rss_rad2"] / sim["rss_rad2"] if lab.get("rss_rad2") else float("nan")
                 ctl = case.settings.controller.upper()
-                print(f"{ctl} {label}: lab RSS {lab.get('rss_rad2', float('nan')):.4g} "
-                      f"(status {lab.get('status')}, stopped {lab.get('stopped_fraction', 0):.1%}, "
-                      f"loop overhead median {lab.get('loop_overhead_median_ms')} ms), "
-                      f"sim RSS {sim['rss_rad2']:.4g}, lab/sim {ratio:.3f}")
-                goals.append(Goal(f"agreement: {ctl} {label}, |lab/sim - 1|", abs(ratio - 1), "<=",
-                                  TOLERANCE))
-                _with_measured_delays(case, out / f"lab-{profile_name}-{case.name}", lab)
+                sims = [sim_rss(case, a) for a in PHASES_S]
+                print(f"{ctl} {label}: sim RSS over the phases "
+                      + " ".join(f"{r:.4g}" for r in sims) + f", mean {np.mean(sims):.4g}")
+                labs = []
+                for i in range(LAB_RUNS):
+                    folder = out / f"lab-{profile_name}-{case.name}-{i}"
+                    lab = run_case_lab(case, folder, LabOptions(testbed=TESTBED))
+                    labs.append(lab.get("rss_rad2", float("nan")))
+                    age = _state_age_s(folder, case.settings.robot_period_s)
+                    own = (f"sim at its state age {age * 1e3:.2f} ms: RSS {sim_rss(case, age):.4g}"
+                           if age is not None else "no state age measured")
+                    print(f"  lab run {i + 1}: RSS {labs[-1]:.4g} (status {lab.get('status')}, "
+                          f"stopped {lab.get('stopped_fraction', 0):.1%}, loop overhead median "
+                          f"{lab.get('loop_overhead_median_ms')} ms); {own}")
+                ratio = float(np.mean(labs) / np.mean(sims))
+                spread = (max(labs) - min(labs)) / np.mean(labs)
+                print(f"  lab mean {np.mean(labs):.4g} (runs spread {spread:.0%} of it), "
+                      f"lab/sim {ratio:.3f}")
+                goals.append(Goal(f"agreement: {ctl} {label}, |lab/sim - 1| (means)",
+                                  abs(ratio - 1), "<=", TOLERANCE))
     finally:
         topology.teardown(TESTBED)
         shutil.rmtree(out, ignore_errors=True)

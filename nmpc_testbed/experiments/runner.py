@@ -39,7 +39,7 @@ def case_meta(case: Case, mode: str) -> dict[str, Any]:
 
 def run_case_sim(case: Case, out: Path | None, *, plot: bool = False) -> dict[str, Any]:
     """Simulate ``case``; with ``out``, write its run folder. Returns the summary row."""
-    from nmpc_testbed.experiments.simulate import simulate
+    from nmpc_testbed.experiments.simulate import ROBOT_STATE_AGE_S, simulate
 
     folder = RunFolder.create(out, case_meta(case, "sim"), overwrite=True) if out else None
     ref = motion(case.motion)
@@ -52,7 +52,8 @@ def run_case_sim(case: Case, out: Path | None, *, plot: bool = False) -> dict[st
             folder.finish("partial", error="interrupted or failed during simulation")
         raise
     cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
-    metrics = score(result.trace, ref, extra={"sim_cpu_s": cpu, "sim_wall_s": wall})
+    metrics = score(result.trace, ref, extra={"sim_cpu_s": cpu, "sim_wall_s": wall,
+                                              "robot_state_age_s": ROBOT_STATE_AGE_S})
     row = {"case": case.name, **case.labels, **_headline(metrics), **rtt_of(result.clock)}
     if folder:
         folder.write_table("trace", result.trace.columns())

@@ -7,6 +7,14 @@ authentication (``wire``). What is modelled: the robot (the mock's joint physics
 500 Hz) and each direction of the network (``channel.Channel``: netem's semantics,
 the same class the lab's userspace engine uses).
 
+The robot's state reaches the plant old: a UR (and the mock) streams it once per 2 ms
+control cycle, and the plant samples on a clock of its own, so what it reads was the
+robot's state a fraction of a cycle before (in the lab a constant for each run, set by
+the phase of the two clocks: 0.8-2.1 ms measured on the mock, ``loop.robot_state_age_ms``
+in a lab run's metrics). The sim sends the state ``robot_state_age_s`` before the
+sample (default: half a cycle, the mean over phases), between the robot's two ticks
+around it; nothing in the loop knows, as nothing in the lab does.
+
 Background traffic (the profile's ``[[traffic]]``): each UDP generator's datagrams, on
 the schedule the lab's generators keep (``traffic_model``), are offered to the channel
 they cross (toward the plant host: forward; toward the controller host: backward), so
@@ -36,12 +44,14 @@ from nmpc_testbed.nodes.controller import ControllerCore
 from nmpc_testbed.nodes.plant import PlantCore
 from nmpc_testbed.nodes.settings import LoopSettings, make_controller
 from nmpc_testbed.profiles import Impairment, Profile
-from nmpc_testbed.robot.base import SpeedCommander
+from nmpc_testbed.robot.base import JointState, SpeedCommander
 from nmpc_testbed.robot.simulated import SimulatedRobot
 
 # Ethernet (14) + IPv4 (20) + UDP (8) around each datagram: what netem's rate sees.
 L2_OVERHEAD_BYTES = 42
 WARMUP_S = 1.0
+# How old the robot's state is when the plant samples it: half of the UR's 2 ms cycle.
+ROBOT_STATE_AGE_S = 0.001
 
 
 @dataclass(frozen=True)
@@ -98,6 +108,19 @@ def background_packets(profile: Profile, start_ns: int, end_ns: int, *, controll
     return out
 
 
+def _aged(now: JointState, before: JointState, lag: float, tick_s: float) -> JointState:
+    """The robot's state ``lag`` ticks before ``now``, within the tick since ``before``:
+    the acceleration is constant over a tick, so this is exact."""
+    if lag == 0.0:
+        return now
+    back = lag * tick_s
+    accel = (now.qd_rad_s - before.qd_rad_s) / tick_s
+    # The robot's clock starts at 0 with the run: its first state is from then.
+    return JointState(max(0.0, now.robot_time_s - back),
+                      now.q_rad - back * now.qd_rad_s + 0.5 * back * back * accel,
+                      now.qd_rad_s - back * accel)
+
+
 def _flip_bit(data: bytes, rng: random.Random) -> bytes:
     b = bytearray(data)
     i = rng.randrange(len(b) * 8)
@@ -107,12 +130,19 @@ def _flip_bit(data: bytes, rng: random.Random) -> bytes:
 
 def simulate(reference: Reference, profile: Profile, settings: LoopSettings, *,
              duration_s: float, seed: int = 0, warmup_s: float = WARMUP_S,
-             controller=None, skip_idle_ticks: bool = True) -> SimResult:
+             controller=None, skip_idle_ticks: bool = True,
+             robot_state_age_s: float = ROBOT_STATE_AGE_S) -> SimResult:
     """Run the loop. ``skip_idle_ticks=False`` steps every tick one by one (the slow,
-    obvious way; the tests check that skipping gives the same trace)."""
+    obvious way; the tests check that skipping gives the same trace).
+    ``robot_state_age_s``: how old the state the plant samples is, 0 to one robot tick."""
+    if not 0.0 <= robot_state_age_s <= settings.robot_period_s:
+        raise ValueError(f"robot_state_age_s must be within 0..{settings.robot_period_s:g} s "
+                         f"(one robot tick), got {robot_state_age_s!r}")
     rng = random.Random(seed)
     key = rng.randbytes(32)
     tick_ns = round(settings.robot_period_s * 1e9)
+    # The state the plant reads lies this far from the robot's current tick toward its last.
+    lag = robot_state_age_s / settings.robot_period_s
     t_start_ns = -round(warmup_s * 1e9)
     n_ticks = round((duration_s + warmup_s) * 1e9 / tick_ns) + 1
     now = [t_start_ns]
@@ -162,6 +192,7 @@ def simulate(reference: Reference, profile: Profile, settings: LoopSettings, *,
     dt_tick = settings.robot_period_s
     stop_accel = settings.stop_accel_rad_s2
     commander = SpeedCommander()
+    before = robot.read_state()  # the robot's state at the tick before this one
 
     k = 0
     while k < n_ticks:
@@ -183,7 +214,7 @@ def simulate(reference: Reference, profile: Profile, settings: LoopSettings, *,
         state = robot.read_state()
         cmd = plant.command(t)
         if k % every == 0:
-            send("backward", plant.state_datagram(t, t, state), t)
+            send("backward", plant.state_datagram(t, t, _aged(state, before, lag, dt_tick)), t)
         # The command holds until the next thing that can change it: a packet's
         # arrival, the next state sample, a schedule step, the plant's own deadline.
         horizon_ns = [t_start_ns + (k // every + 1) * every * tick_ns]
@@ -219,6 +250,7 @@ def simulate(reference: Reference, profile: Profile, settings: LoopSettings, *,
                                     commander.tick(st_i.qd_rad_s, cmd.u_rad_s2, dt_tick))
                     robot.command_speed(qd_target, a, dt_tick)
                 robot.advance(dt_tick)
+        before = JointState(state.robot_time_s + (n - 1) * dt_tick, q_ticks[-1], qd_ticks[-1])
         if hi > 0:
             a0 = max(lo, 0)
             sl = slice(a0 - lo, n)

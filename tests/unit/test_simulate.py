@@ -139,3 +139,34 @@ def test_background_traffic_queues_the_loop_behind_it():
     with pytest.raises(ProfileError) as e:
         simulate(Sine(), tcp, LoopSettings(), duration_s=1)
     assert e.value.field == "traffic[0].kind"
+
+
+def _sent_and_true(age_s: float):
+    """Each state the controller got (from 50 ms into the motion) beside the robot's own
+    trace at the sample time, one tick before it, and its velocity there."""
+    r = simulate(Sine(), EMPTY_PROFILE, LoopSettings(), duration_s=3, robot_state_age_s=age_s)
+    c, tr = r.controller_columns, r.trace
+    sample_s = c["sample_time_ns"] / 1e9
+    keep = sample_s >= 0.05
+    i = np.searchsorted(tr.t_s, sample_s[keep] - 1e-9)  # the tick the sample was taken at
+    assert np.allclose(tr.t_s[i], sample_s[keep])
+    return c["q_rad_0"][keep], tr.q_rad[i, 0], tr.q_rad[i - 1, 0], tr.qd_rad_s[i, 0]
+
+
+def test_the_state_the_plant_samples_is_as_old_as_the_robots_stream_makes_it():
+    sent, at_sample, tick_before, qd = _sent_and_true(0.0)
+    assert np.array_equal(sent, at_sample)
+    sent, at_sample, tick_before, qd = _sent_and_true(0.002)  # a whole tick: the one before
+    assert np.allclose(sent, tick_before, atol=1e-12)
+    # The default: half a tick, between the two, and what it lacks is the motion of 1 ms.
+    sent, at_sample, tick_before, qd = _sent_and_true(0.001)
+    moving = np.abs(qd) > 0.1
+    assert moving.sum() > 20
+    lo, hi = np.minimum(at_sample, tick_before), np.maximum(at_sample, tick_before)
+    assert np.all((sent[moving] > lo[moving]) & (sent[moving] < hi[moving]))
+    assert np.allclose(at_sample - sent, 0.001 * qd, atol=1e-5)
+
+
+def test_a_state_age_beyond_one_robot_tick_is_refused():
+    with pytest.raises(ValueError, match="robot_state_age_s"):
+        simulate(Sine(), EMPTY_PROFILE, LoopSettings(), duration_s=1, robot_state_age_s=0.003)
