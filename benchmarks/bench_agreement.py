@@ -8,8 +8,8 @@ UR through ur-rtde, both nodes in their namespaces, the bridge impaired as the p
 
 What is compared: a lab run's RSS depends on one thing no run controls, the phase of the
 mock's and the plant's 500 Hz clocks, which sets how old the robot's state is when the
-plant samples it (0-2 ms, fixed for a run); under 50/250 ms the MPC's RSS moves by about
-as much as the tolerance per millisecond of it. So each case runs ``LAB_RUNS`` times in
+plant samples it (0-2 ms, fixed for a run); under 50/250 ms the MPC's RSS moves by up to
+40 % between phases (sim), more than the tolerance. So each case runs ``LAB_RUNS`` times in
 the lab (each a new phase), and the sim side is the mean over the phases (the sim at
 state ages spread evenly over one tick). The goal is on the ratio of the two means; each
 lab run is printed beside the sim at its own measured state age.

@@ -10,7 +10,7 @@ the same class the lab's userspace engine uses).
 The robot's state reaches the plant old: a UR (and the mock) streams it once per 2 ms
 control cycle, and the plant samples on a clock of its own, so what it reads was the
 robot's state a fraction of a cycle before (in the lab a constant for each run, set by
-the phase of the two clocks: 0.8-2.1 ms measured on the mock, ``loop.robot_state_age_ms``
+the phase of the two clocks: 0.5-2.1 ms measured on the mock, ``loop.robot_state_age_ms``
 in a lab run's metrics). The sim sends the state ``robot_state_age_s`` before the
 sample (default: half a cycle, the mean over phases), between the robot's two ticks
 around it; nothing in the loop knows, as nothing in the lab does.
@@ -110,7 +110,8 @@ def background_packets(profile: Profile, start_ns: int, end_ns: int, *, controll
 
 def _aged(now: JointState, before: JointState, lag: float, tick_s: float) -> JointState:
     """The robot's state ``lag`` ticks before ``now``, within the tick since ``before``:
-    the acceleration is constant over a tick, so this is exact."""
+    exact while the acceleration is constant over the tick (it is, but for a joint that
+    comes to rest within it)."""
     if lag == 0.0:
         return now
     back = lag * tick_s

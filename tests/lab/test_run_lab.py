@@ -27,10 +27,10 @@ SLACK_MS = 10 if ROBOT == "mock" else 50
 PROCESSES = {"plant": 0, "controller": 0, **({"mock": 0} if ROBOT == "mock" else {})}
 
 
-# The UML guest's one emulated CPU sometimes cannot keep the plant's 500 Hz at all (a
-# loaded host stalls the guest for whole seconds); the run is then still checked for
-# everything but how well the arm tracked and how late the packets were. On this host a
-# normal guest run has 1-4 % of its ticks late, and one that lost the sine, more.
+# The UML guest's one emulated CPU sometimes cannot keep the plant's 500 Hz (a loaded
+# host stalls the guest); such a run is still checked for everything but how well the
+# arm tracked and how late the packets were. Normal guest runs here have 1-4 % of their
+# ticks late. (Once in CI a guest MPC run lost the sine, RSS 0.21; its logs are gone.)
 GUEST_UNTIMELY = 0.10
 
 
