@@ -182,7 +182,9 @@ def test_a_robot_gone_silent_mid_command_costs_stop_a_bounded_time(mock, robot):
 
 
 def test_close_stops_the_robot_and_ends_the_script(mock):
-    robot = RtdeRobot(mock.address)
+    # A watchdog well beyond the pause below: at the default 10 Hz a loaded host that
+    # sleeps 0.1 s a little long lets it end the script first, as a real UR would.
+    robot = RtdeRobot(mock.address, watchdog_hz=2.0)
     robot.command_speed(np.full(6, 0.2), 5.0, 0.002)
     time.sleep(0.1)
     robot.close()
