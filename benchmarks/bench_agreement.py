@@ -28,9 +28,7 @@ import numpy as np
 from benchmarks.goals import Goal
 from nmpc_testbed.experiments import catalog
 from nmpc_testbed.experiments.lab import LabOptions, run_case_lab
-from nmpc_testbed.experiments.references import motion
-from nmpc_testbed.experiments.runner import score
-from nmpc_testbed.experiments.simulate import simulate
+from nmpc_testbed.experiments.runner import run_case_sim
 from nmpc_testbed.profiles import load_profile, load_topology
 
 CASES = [("paper-100-100", "100/100 ms"), ("split-f050-b250", "50/250 ms")]
@@ -42,10 +40,7 @@ PHASES_S = (0.00025, 0.00075, 0.00125, 0.00175)
 
 
 def sim_rss(case, state_age_s: float) -> float:
-    ref = motion(case.motion)
-    result = simulate(ref, case.profile, case.settings, duration_s=case.duration_s,
-                      seed=case.seed, robot_state_age_s=state_age_s)
-    return score(result.trace, ref).rss_rad2
+    return run_case_sim(case, None, robot_state_age_s=state_age_s)["rss_rad2"]
 
 
 def _state_age_s(folder: Path, tick_s: float) -> float | None:

@@ -37,23 +37,28 @@ def case_meta(case: Case, mode: str) -> dict[str, Any]:
     }
 
 
-def run_case_sim(case: Case, out: Path | None, *, plot: bool = False) -> dict[str, Any]:
-    """Simulate ``case``; with ``out``, write its run folder. Returns the summary row."""
+def run_case_sim(case: Case, out: Path | None, *, plot: bool = False,
+                 robot_state_age_s: float | None = None) -> dict[str, Any]:
+    """Simulate ``case``; with ``out``, write its run folder. Returns the summary row.
+    ``robot_state_age_s``: the sim's model of it (default ``ROBOT_STATE_AGE_S``)."""
     from nmpc_testbed.experiments.simulate import ROBOT_STATE_AGE_S, simulate
+
+    if robot_state_age_s is None:
+        robot_state_age_s = ROBOT_STATE_AGE_S
 
     folder = RunFolder.create(out, case_meta(case, "sim"), overwrite=True) if out else None
     ref = motion(case.motion)
     cpu0, wall0 = time.process_time(), time.perf_counter()
     try:
         result = simulate(ref, case.profile, case.settings, duration_s=case.duration_s,
-                          seed=case.seed)
+                          seed=case.seed, robot_state_age_s=robot_state_age_s)
     except BaseException:
         if folder:
             folder.finish("partial", error="interrupted or failed during simulation")
         raise
     cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
     metrics = score(result.trace, ref, extra={"sim_cpu_s": cpu, "sim_wall_s": wall,
-                                              "robot_state_age_s": ROBOT_STATE_AGE_S})
+                                              "robot_state_age_s": robot_state_age_s})
     row = {"case": case.name, **case.labels, **_headline(metrics), **rtt_of(result.clock)}
     if folder:
         folder.write_table("trace", result.trace.columns())

@@ -34,10 +34,11 @@ PROCESSES = {"plant": 0, "controller": 0, **({"mock": 0} if ROBOT == "mock" else
 GUEST_UNTIMELY = 0.10
 
 
-def _untimely(metrics: dict) -> str | None:
+def _untimely(meta: dict, metrics: dict) -> str | None:
     """Why a guest run's timing is not judged (the plant missed its clock), or None."""
     plant = metrics["counters"]["plant"]
-    expected = (plant["ended_ns"] - plant["started_ns"]) / 2e6  # its 2 ms robot ticks
+    tick_ns = meta["settings"]["robot_period_s"] * 1e9
+    expected = (plant["ended_ns"] - plant["started_ns"]) / tick_ns
     off = (plant["late_ticks"] + max(0.0, expected - plant["ticks"])) / max(expected, 1.0)
     if ROBOT != "sim" or off <= GUEST_UNTIMELY:
         return None
@@ -63,7 +64,7 @@ def _check_run_folder(folder, controller: str) -> dict:
     ctl = read_csv(folder / "controller.csv")
     assert len(ctl["t_recv_ns"]) > 0.9 * DURATION_S / 0.05  # states kept arriving
     loop = metrics["extra"]["loop"]
-    untimely = _untimely(metrics)
+    untimely = _untimely(meta, metrics)
     # What crossed the bridge was delayed as the profile says (100 ms each way): never
     # early, and late only by what the nodes add (the UML guest adds a lot).
     for d in ("forward_delay_ms", "backward_delay_ms"):
