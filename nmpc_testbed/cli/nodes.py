@@ -8,6 +8,7 @@ from pathlib import Path
 import typer
 
 from nmpc_testbed.cli.common import print_json
+from nmpc_testbed.nodes.rehearsal import DEFAULT_LEAD_S
 
 _CONTROLLER = typer.Option("mpc", "--controller", "-c", help="mpc or pid.")
 _COMPENSATION = typer.Option(None, "--compensation",
@@ -16,6 +17,9 @@ _DT = typer.Option(50.0, "--dt-ms", help="Controller period and MPC step, ms (th
 _KEY = typer.Option(None, "--key", help="Shared key file (make one with `nmpc-testbed keygen`).")
 _RT = typer.Option(0, "--rt-priority", min=0, max=99,
                    help="SCHED_FIFO priority for the node's loop (root; 0 = normal scheduling).")
+_REHEARSE = typer.Option(DEFAULT_LEAD_S * 1e3, "--rehearse-ms", min=0,
+                       help="Rehearse the packet path this long before each packet is due, so it "
+                       "runs on warm caches (0 = never).")
 _INSECURE = typer.Option(False, "--insecure",
                          help="No packet authentication (both nodes must say so). Only on a closed network.")
 
@@ -82,6 +86,7 @@ def serve(
     max_age_ms: float = typer.Option(2000.0, "--max-age-ms", help="Older packets are rejected as stale."),
     log: Path = typer.Option(None, "--log", help="Folder for controller.csv and controller.json."),
     rt_priority: int = _RT,
+    rehearse_ms: float = _REHEARSE,
     as_json: bool = typer.Option(False, "--json", help="Print the final report as JSON."),
 ) -> int:
     """Run the controller node (the server) on this host: state in, control out."""
@@ -93,7 +98,7 @@ def serve(
                      key=_key(key, insecure), bind=_hostport(bind, CONTROL_PORT, "--bind"),
                      t0_ns=t0_ns, motion=motion, duration_s=duration, log_dir=log,
                      max_age_s=max_age_ms / 1e3, rt_priority=rt_priority or None,
-                     ready_file=ready_file, t0_file=t0_file)
+                     ready_file=ready_file, t0_file=t0_file, rehearsal_lead_s=rehearse_ms / 1e3 or None)
     report = run_controller(cfg)
     _print_report(report, as_json)
     return 0
@@ -117,6 +122,7 @@ def client(
     max_age_ms: float = typer.Option(2000.0, "--max-age-ms"),
     log: Path = typer.Option(None, "--log", help="Folder for plant.csv and plant.json."),
     rt_priority: int = _RT,
+    rehearse_ms: float = _REHEARSE,
     as_json: bool = typer.Option(False, "--json"),
 ) -> int:
     """Run the plant node (the client) next to the robot: sample, send state, apply control."""
@@ -127,7 +133,8 @@ def client(
         t0_ns = time.time_ns()
     cfg = NodeConfig(settings=settings, key=_key(key, insecure), bind=_hostport(bind, PLANT_PORT, "--bind"),
                      t0_ns=t0_ns, duration_s=duration, log_dir=log, max_age_s=max_age_ms / 1e3,
-                     rt_priority=rt_priority or None, ready_file=ready_file, t0_file=t0_file)
+                     rt_priority=rt_priority or None, ready_file=ready_file, t0_file=t0_file,
+                     rehearsal_lead_s=rehearse_ms / 1e3 or None)
     report = run_plant_node(cfg, _hostport(server, CONTROL_PORT, "--server"), robot,
                             robot_watchdog_s=robot_watchdog_ms / 1e3 if robot_watchdog_ms else None)
     _print_report(report, as_json)

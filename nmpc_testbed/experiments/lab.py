@@ -38,6 +38,7 @@ from nmpc_testbed.experiments.references import motion
 from nmpc_testbed.experiments.runfolder import RunFolder, read_csv
 from nmpc_testbed.experiments.runner import _headline, case_meta, rtt_of, score
 from nmpc_testbed.nodes.process import CONTROL_PORT, PLANT_PORT, TAIL_S
+from nmpc_testbed.nodes.rehearsal import DEFAULT_LEAD_S
 from nmpc_testbed.profiles import impairment_to_table
 from nmpc_testbed.stopflag import StopFlag
 
@@ -50,6 +51,8 @@ READY_TIMEOUT_S = 90.0
 STOP_TIMEOUT_S = 10.0
 # The nodes run SCHED_FIFO like the mock and the userspace engine (nmpc_testbed.realtime).
 RT_PRIORITY = 10
+# How long before each packet is due the nodes rehearse its path (nodes/rehearsal.py).
+REHEARSE_MS = DEFAULT_LEAD_S * 1e3
 
 
 @dataclass
@@ -60,6 +63,7 @@ class LabOptions:
     robot: str = "mock"  # or ur:ADDRESS (a real robot reached from the plant host)
     keep_testbed: bool = False  # leave a testbed this run brought up
     robot_watchdog_s: float | None = None  # the robot's watchdog on the plant node
+    rehearse_ms: float = REHEARSE_MS  # the nodes' rehearsal lead (nodes/rehearsal.py); 0: none
 
 
 class LabLoop:
@@ -74,7 +78,7 @@ class LabLoop:
 
     def __init__(self, testbed: str, case: Case, logs: Path, key: Path, *, robot: str = "mock",
                  duration_s: float | None = None, robot_watchdog_s: float | None = None,
-                 hosts=None) -> None:
+                 hosts=None, rehearse_ms: float | None = None) -> None:
         """``hosts``: where the controller and plant hosts are (``.controller``, ``.plant``,
         each with ``.name``, ``.ip`` and ``.netns``); default: the testbed's state file.
         Another source serves a bridge this host does not own (e.g. a UML guest's)."""
@@ -84,6 +88,7 @@ class LabLoop:
         self.state = hosts if hosts is not None else load_state(testbed)
         self.robot = robot
         self.robot_watchdog_s = robot_watchdog_s
+        self.rehearse_ms = REHEARSE_MS if rehearse_ms is None else rehearse_ms
         self.t0_ns: int | None = None  # set by ``go`` once every node is ready
         self.t0_file = logs / "t0"
         self.duration_s = case.duration_s if duration_s is None else duration_s
@@ -121,7 +126,8 @@ class LabLoop:
         return ["--key", str(self.key), "--t0-file", str(self.t0_file),
                 "--ready-file", str(self._next_dir(name) / f"{name}.ready"),
                 "--duration", str(self.duration_s), "--dt-ms", str(s.dt_s * 1e3),
-                "--compensation", s.compensation, "--json", "--rt-priority", str(RT_PRIORITY)]
+                "--compensation", s.compensation, "--json", "--rt-priority", str(RT_PRIORITY),
+                "--rehearse-ms", str(self.rehearse_ms)]
 
     def start_mock(self, wait_s: float = 15.0) -> None:
         plant = self.state.plant
@@ -307,12 +313,14 @@ def run_case_lab(case: Case, out: Path, options: LabOptions | None = None, *,
     """Run ``case`` in the lab into the run folder ``out``; return its summary row."""
     opt = options or LabOptions()
     return run_case_on(LocalBed(opt), case, out, robot=opt.robot,
-                       robot_watchdog_s=opt.robot_watchdog_s, progress=progress)
+                       robot_watchdog_s=opt.robot_watchdog_s, progress=progress,
+                       rehearse_ms=opt.rehearse_ms)
 
 
 def run_case_on(bed, case: Case, out: Path, *, robot: str = "mock",
                 robot_watchdog_s: float | None = None,
-                progress: Callable[[float], None] | None = None) -> dict[str, Any]:
+                progress: Callable[[float], None] | None = None,
+                rehearse_ms: float | None = None) -> dict[str, Any]:
     """Run ``case`` on a bed (where the bridge is: ``LocalBed``, or another host's, as
     the UML box): ``bed.meta()``, ``open(profile)`` (then ``bed.hosts`` and its ``engine``),
     ``apply(forward, backward, source)`` for schedule steps, ``counters()``, ``close()``."""
@@ -351,7 +359,7 @@ def run_case_on(bed, case: Case, out: Path, *, robot: str = "mock",
         key = keydir / "key"
         wire.generate_key(key)
         loop = LabLoop(bed.name, case, logs, key, robot=robot, robot_watchdog_s=robot_watchdog_s,
-                       hosts=bed.hosts)
+                       hosts=bed.hosts, rehearse_ms=rehearse_ms)
         loop.start(stop=asked)
         t0_ns = loop.t0_ns
         schedule = list(case.profile.schedule)

@@ -777,13 +777,14 @@ class _BoxBed:
 
 def run_case_box(case: Any, out: Path, box: UmlBox, *, robot: str = "mock",
                  robot_watchdog_s: float | None = None,
-                 progress: Callable[[float], None] | None = None) -> dict[str, Any]:
+                 progress: Callable[[float], None] | None = None,
+                 rehearse_ms: float | None = None) -> dict[str, Any]:
     """Run ``case`` through the box into the run folder ``out``, as ``run_case_lab`` does
     on a testbed; the box is shaped to the case's profile and back. Its summary row."""
     from nmpc_testbed.experiments.lab import run_case_on
 
     return run_case_on(_BoxBed(box, robot), case, out, robot=robot,
-                       robot_watchdog_s=robot_watchdog_s, progress=progress)
+                       robot_watchdog_s=robot_watchdog_s, progress=progress, rehearse_ms=rehearse_ms)
 
 
 # --------------------------------------------------------------------------- command line

@@ -1,10 +1,12 @@
 """The plant node on a real UDP socket with a real robot (lab, or ``client`` by hand).
 
-A 500 Hz loop on absolute deadlines. Between ticks it waits in ``poll`` for control
+A 500 Hz loop on absolute deadlines. Between ticks it waits in ``select`` for control
 datagrams; a new valid control is applied AT ONCE (not at the next tick), so the loop
 adds no tick quantisation to the delay the network made. Every tick it reads the
 robot, applies the command for the tick (or stops the robot when the watchdog says so)
-and, every state period, sends the state. The robot adapter's errors (a lost
+and, every state period, sends the state. With a ``Rehearsal`` (``nodes/rehearsal.py``) it
+decodes the last control again on an understudy shortly before the next one is due, so
+the real one finds that code warm. The robot adapter's errors (a lost
 connection) mark the state packets faulty and are retried; the loop never dies of them.
 """
 
@@ -22,6 +24,7 @@ import numpy as np
 from nmpc_testbed.errors import RobotError
 from nmpc_testbed.nodes.log import Log
 from nmpc_testbed.nodes.plant import Command, PlantCore
+from nmpc_testbed.nodes.rehearsal import Rehearsal
 from nmpc_testbed.nodes.server import RECV_BYTES
 from nmpc_testbed.robot.base import JointState, Robot, SpeedCommander
 
@@ -66,7 +69,8 @@ class PlantLog:
 def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[str, int], *,
               until_ns: Callable[[], int | None] = lambda: None,
               should_stop: Callable[[], bool] = lambda: False,
-              clock_ns: Callable[[], int] = time.time_ns, log: PlantLog | None = None) -> dict:
+              clock_ns: Callable[[], int] = time.time_ns, log: PlantLog | None = None,
+              rehearsal: Rehearsal | None = None) -> dict:
     """Run the plant loop until ``until_ns()`` (None: not known yet) or ``should_stop()``. The robot is stopped
     when the loop ends, however it ends. A robot error marks the node faulty (state
     packets say so) until a read succeeds again: the adapter reconnects by itself."""
@@ -105,7 +109,15 @@ def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[
 
     try:
         while not should_stop():
-            wait_s = (next_tick - time.monotonic_ns()) / 1e9
+            mono = time.monotonic_ns()
+            wait_s = (next_tick - mono) / 1e9
+            early = False  # waking for a rehearsal, not for the tick
+            if rehearsal is not None and wait_s > 0:
+                if rehearsal.run_if_due(mono):
+                    continue
+                until_rehearsal = rehearsal.wait_s(mono)
+                if until_rehearsal is not None and until_rehearsal < wait_s:
+                    wait_s, early = until_rehearsal, True
             # select takes microseconds (poll only whole milliseconds, rounded up: up
             # to 1 ms late every tick).
             if wait_s > 0 and select.select([sock], [], [], wait_s)[0]:
@@ -115,12 +127,17 @@ def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[
                     except (BlockingIOError, OSError):
                         break
                     now = clock_ns()
+                    arrived = time.monotonic_ns()
                     if core.on_datagram(data, now):
                         cmd = core.command(now)
                         # The current tick's command again, with the new input.
                         apply(cmd, now, new_tick=False)
                         if log is not None and not cmd.stop:
                             log.applied.append(clock_ns(), cmd.based_on_ns, core.echo_send_ns)
+                        if rehearsal is not None:  # after the apply: not in its way
+                            rehearsal.arrived(data, arrived)
+                continue
+            if early:
                 continue
             # The tick. Both clocks at the sample: the pair joins the robot's own trace
             # (CLOCK_MONOTONIC) to the run's time axis, so it must be one instant.

@@ -19,6 +19,7 @@ from typing import Any
 from nmpc_testbed import wire
 from nmpc_testbed.experiments.references import motion
 from nmpc_testbed.experiments.runfolder import atomic_write_json
+from nmpc_testbed.nodes.rehearsal import DEFAULT_LEAD_S, Rehearsal
 from nmpc_testbed.nodes.settings import LoopSettings, make_controller
 from nmpc_testbed.stopflag import StopFlag
 
@@ -43,6 +44,9 @@ class NodeConfig:
     rt_priority: int | None = None  # SCHED_FIFO for the loop (as root); None: normal
     ready_file: Path | None = None  # written once the node is set up and its loop runs
     t0_file: Path | None = None
+    # Rehearse the packet path this long before each packet is due (nodes/rehearsal.py);
+    # None: never.
+    rehearsal_lead_s: float | None = DEFAULT_LEAD_S
 
     def decoder(self) -> wire.Decoder:
         age = round(self.max_age_s * 1e9)
@@ -95,18 +99,34 @@ def run_controller(cfg: NodeConfig) -> dict[str, Any]:
     from nmpc_testbed.realtime import tune_process
 
     stop = StopFlag()
-    controller = make_controller(cfg.settings)
     log_path = cfg.log_dir / "controller.csv" if cfg.log_dir else None
-    core = ControllerCore(cfg.settings, controller, motion(cfg.motion), wire.Encoder(cfg.key),
-                          cfg.decoder(), t0_ns=cfg.t0_ns, log_path=log_path)
-    start = StartTime(cfg, core.start)
+
+    def make_core(log: bool) -> ControllerCore:
+        return ControllerCore(cfg.settings, make_controller(cfg.settings), motion(cfg.motion),
+                              wire.Encoder(cfg.key), cfg.decoder(), t0_ns=cfg.t0_ns, log=log,
+                              log_path=log_path if log else None)
+
+    core = make_core(log=True)
+    rehearsal = understudy = None
+    if cfg.rehearsal_lead_s:
+        # The same step on a core of its own, its output thrown away (nodes/rehearsal.py).
+        understudy = make_core(log=False)
+        rehearsal = Rehearsal(lambda data: understudy.on_datagram(data, time.time_ns()),
+                              cfg.rehearsal_lead_s)
+
+    def started(t0_ns: int) -> None:
+        core.start(t0_ns)
+        if understudy is not None:
+            understudy.start(t0_ns)
+
+    start = StartTime(cfg, started)
     sock = bind_udp(*cfg.bind)
     notes = tune_process(cfg.rt_priority) if cfg.rt_priority else []
     _ready(cfg)
     started = time.time_ns()
     stats: dict[str, Any] = {}
     try:
-        stats = serve(core, sock, until_ns=start.until_ns, should_stop=stop)
+        stats = serve(core, sock, until_ns=start.until_ns, should_stop=stop, rehearsal=rehearsal)
     finally:
         sock.close()
         report = {
@@ -116,6 +136,7 @@ def run_controller(cfg: NodeConfig) -> dict[str, Any]:
             "send_errors": stats.get("send_errors"), "rejected": core.decoder.counts,
             "buffer": dict(core.buffer.counts), "controller_status": core.status_counts,
             "clock": core.clock_report(), "process": notes,
+            "rehearsals": rehearsal.count if rehearsal is not None else 0,
         }
         if core.log is not None and log_path is not None:
             core.log.close()
@@ -142,12 +163,22 @@ def run_plant_node(cfg: NodeConfig, server: tuple[str, int], robot_spec: str,
     sock = bind_udp(*cfg.bind)
     notes = tune_process(cfg.rt_priority) if cfg.rt_priority else []
     start = StartTime(cfg)
+    rehearsal = None
+    if cfg.rehearsal_lead_s:
+        understudy = PlantCore(cfg.settings, wire.Encoder(cfg.key), cfg.decoder())
+
+        def rehearse(data: bytes) -> None:
+            now = time.time_ns()
+            understudy.on_datagram(data, now)
+            understudy.command(now)
+
+        rehearsal = Rehearsal(rehearse, cfg.rehearsal_lead_s)
     _ready(cfg)
     started = time.time_ns()
     stats: dict[str, Any] = {}
     try:
         stats = run_plant(core, robot, sock, server, until_ns=start.until_ns, should_stop=stop,
-                          log=log)
+                          log=log, rehearsal=rehearsal)
     finally:
         sock.close()
         try:
@@ -160,6 +191,7 @@ def run_plant_node(cfg: NodeConfig, server: tuple[str, int], robot_spec: str,
             "settings": cfg.settings.as_dict(), **stats, "rejected": core.decoder.counts,
             "buffer": dict(core.buffer.counts), "robot_errors": log.robot_errors,
             "robot_error_count": log.robot_error_count, "process": notes,
+            "rehearsals": rehearsal.count if rehearsal is not None else 0,
         }
         log.close()
         if cfg.log_dir is not None:
