@@ -105,6 +105,10 @@ _U4 = np.dtype(">u4")
 _F32_ABS_MASK = np.uint32(0x7FFF_FFFF)
 _F32_INF_BITS = 0x7F80_0000
 _max_reduce = np.maximum.reduce  # ndarray.max() adds a Python wrapper
+# One step (u0 only, the paper's packet): six values, read with struct; numpy's calls
+# cost more than the work at this size.
+_U_BITS_1 = struct.Struct(f">{N_JOINTS}I")
+_U_F32_1 = struct.Struct(f">{N_JOINTS}f")
 
 HEADER_BYTES = _HEADER.size  # 40
 STATE_PAYLOAD_BYTES = 2 * N_JOINTS * 8 + _STATE_TAIL.size  # 132
@@ -543,15 +547,23 @@ class Decoder:
             # Checked on the float32 bit patterns, before any float arithmetic: with the
             # sign cleared they order like |u|, and NaN/inf sort above every finite value.
             # (Converting a signalling NaN would raise a floating-point warning.)
-            raw = np.frombuffer(data, _U4, N_JOINTS * steps, HEADER_BYTES + CONTROL_PREFIX_BYTES)
-            magnitude = int(_max_reduce(raw & _F32_ABS_MASK))
+            offset = HEADER_BYTES + CONTROL_PREFIX_BYTES
+            if steps == 1:
+                raw = None
+                magnitude = max([b & 0x7FFF_FFFF for b in _U_BITS_1.unpack_from(data, offset)])
+            else:
+                raw = np.frombuffer(data, _U4, N_JOINTS * steps, offset)
+                magnitude = int(_max_reduce(raw & _F32_ABS_MASK))
             if magnitude > self._u_max_bits:
                 if magnitude >= _F32_INF_BITS:
                     return self._reject(Reason.NON_FINITE, "NaN or inf in u")
                 u_abs = float(np.array(magnitude, np.uint32).view(np.float32))
                 return self._reject(Reason.OUT_OF_LIMITS,
                                     f"|u| = {u_abs:.6g} > {self._u_max:g} rad/s^2")
-            u = raw.view(_F4).astype(np.float64)
+            # Finite and within the limits (checked above), so the conversion is exact
+            # and raises nothing.
+            u = (np.array(_U_F32_1.unpack_from(data, offset)) if raw is None
+                 else raw.view(_F4).astype(np.float64))
             sample_now_ns, send_now_ns = now_ns, now_ns + clock_offset_ns
         max_age_ns, max_future_ns = self.max_age_ns, self.max_future_ns
         if (send_time_ns - send_now_ns > max_future_ns

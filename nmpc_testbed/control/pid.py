@@ -100,28 +100,36 @@ class Pid:
             raise ValueError(f"reference must have shape (M, 6, 2), got {reference.shape}")
         if not isinstance(memory, PidMemory) or memory.integral.shape != (N_JOINTS,):
             memory = None
-        r0 = reference[0]
-        if not (math.isfinite(t_s) and np.isfinite(x0).all() and np.isfinite(r0).all()):
+        # Six joints: plain floats cost a fraction of numpy calls on (6,) arrays, and the
+        # same operations in the same order give the same doubles.
+        q, qd = x0.T.tolist()
+        r_q, r_qd = reference[0].T.tolist()
+        if not (math.isfinite(t_s) and all(map(math.isfinite, q + qd + r_q + r_qd))):
             return self._result(np.zeros(N_JOINTS), "invalid-input", start, memory,
                                 "non-finite time, state or reference")
         g, u_max = self.gains, self.limits.u_max_rad_s2
-        e = r0[:, 0] - x0[:, 0]
-        de = r0[:, 1] - x0[:, 1]
+        kp, ki, kd = g.kp, g.ki, g.kd
         if memory is None:
-            integral, elapsed = np.zeros(N_JOINTS), 0.0
+            integral, elapsed = [0.0] * N_JOINTS, 0.0
         else:
-            integral, elapsed = memory.integral, max(0.0, t_s - memory.t_s)
-        proposed = integral + e * elapsed
-        u_free = g.kp * e + g.ki * proposed + g.kd * de
-        # Clamping: hold the integral where the output is saturated and e pushes it further.
-        winding = (np.abs(u_free) > u_max) & (np.sign(e) == np.sign(u_free))
-        integral = np.where(winding, integral, proposed)
-        u = np.clip(g.kp * e + g.ki * integral + g.kd * de, -u_max, u_max)
-        held = int(winding.sum())
-        return self._result(u, "optimal", start, PidMemory(t_s=t_s, integral=integral),
+            integral, elapsed = memory.integral.tolist(), max(0.0, t_s - memory.t_s)
+        u, kept, held = [], [], 0
+        for j in range(N_JOINTS):
+            e, de = r_q[j] - q[j], r_qd[j] - qd[j]
+            proposed = integral[j] + e * elapsed
+            u_free = kp * e + ki * proposed + kd * de
+            # Clamping: hold the integral where the output is saturated and e pushes it
+            # further (|u_free| > u_max > 0, so u_free has a sign).
+            winding = abs(u_free) > u_max and ((e > 0) == (u_free > 0)) and e != 0
+            value = integral[j] if winding else proposed
+            held += winding
+            kept.append(value)
+            u.append(min(max(kp * e + ki * value + kd * de, -u_max), u_max))
+        return self._result(np.array(u), "optimal", start,
+                            PidMemory(t_s=t_s, integral=np.array(kept)),
                             f"integral held on {held} joint(s)" if held else "")
 
     def _result(self, u0: np.ndarray, status: str, start: float, memory: Any,
                 detail: str) -> ControlStep:
-        return ControlStep(u0=u0, u_sequence=np.tile(u0, (self.horizon, 1)), status=status,
+        return ControlStep(u0=u0, u_sequence=u0[None, :].repeat(self.horizon, axis=0), status=status,
                            solve_time_s=time.perf_counter() - start, memory=memory, detail=detail)

@@ -132,8 +132,13 @@ def run_plant(core: PlantCore, robot: Robot, sock: socket.socket, server: tuple[
                         cmd = core.command(now)
                         # The current tick's command again, with the new input.
                         apply(cmd, now, new_tick=False)
-                        if log is not None and not cmd.stop:
-                            log.applied.append(clock_ns(), cmd.based_on_ns, core.echo_send_ns)
+                        if log is not None:
+                            if not cmd.stop:
+                                log.applied.append(clock_ns(), cmd.based_on_ns, core.echo_send_ns)
+                            # Now, with the next control a state period away: written in
+                            # its own time, a second of ticks (5 ms of formatting here)
+                            # held up every control that came meanwhile.
+                            log.ticks.flush()
                         if rehearsal is not None:  # after the apply: not in its way
                             rehearsal.arrived(data, arrived)
                 continue
