@@ -353,20 +353,23 @@ class Encoder:
               echo_send_time_ns: int = 0, echo_recv_time_ns: int = 0,
               status: StatusFlag | int = StatusFlag.NONE) -> bytes:
         """A STATE datagram (172 bytes, 204 with MAC)."""
-        joints = np.empty(2 * N_JOINTS, dtype=_F8)
         try:
-            joints[:N_JOINTS] = q_rad
-            joints[N_JOINTS:] = qd_rad_s
+            q = np.asarray(q_rad, dtype=float)
+            qd = np.asarray(qd_rad_s, dtype=float)
         except (ValueError, TypeError) as exc:
             raise ValueError(f"STATE: q_rad and qd_rad_s must have shape (6,) ({exc})") from None
+        if q.shape != (N_JOINTS,) or qd.shape != (N_JOINTS,):
+            raise ValueError(f"STATE: q_rad and qd_rad_s must have shape (6,), got {q.shape} "
+                             f"and {qd.shape}")
+        # One struct call for the whole payload: cheaper than numpy on twelve values.
         try:
-            tail = _STATE_TAIL.pack(robot_time_s, applied_sample_time_ns, echo_send_time_ns,
-                                    echo_recv_time_ns, int(status))
+            payload = _STATE_PAYLOAD.pack(*q.tolist(), *qd.tolist(), robot_time_s,
+                                          applied_sample_time_ns, echo_send_time_ns,
+                                          echo_recv_time_ns, int(status))
         except struct.error as exc:
             raise ValueError(f"STATE: robot_time_s must be a float, the *_time_ns i64 "
                              f"integers and status a u32 ({exc})") from None
-        return self._finish(Kind.STATE, 0, sample_time_ns, send_time_ns,
-                            joints.tobytes() + tail)
+        return self._finish(Kind.STATE, 0, sample_time_ns, send_time_ns, payload)
 
     def control(self, *, sample_time_ns: int, send_time_ns: int, start_time_ns: int,
                 step_ns: int, u: np.ndarray) -> bytes:
