@@ -11,6 +11,8 @@ node) under the paper's 100/100 ms profile, MPC and PID, one sine run each:
   guest's bridge and netem (``nmpc_testbed.lab.umlbox``).
 
 Goals (issue 4), per engine over both runs' controls: median <= 1 ms, p99 <= 3 ms.
+The nodes rehearse their packet path before each packet (``nodes/rehearsal.py``, the
+default); on the userspace engine both cases run once more without, for comparison.
 Printed too: where the time goes, from the nodes' stamps (backward: the plant's sample
 -> send and the network beyond its 100 ms; controller: state received -> control sent;
 forward: the network beyond its 100 ms and the plant's apply), the age of the robot's
@@ -146,6 +148,13 @@ def run_userspace(out: Path) -> list[dict[str, np.ndarray]]:
         _probe_alone("userspace", tb, delays)
         results = _run_all(cases, out, "userspace", "userspace",
                            lambda case, folder: run_case_lab(case, folder, LabOptions(testbed=name)))
+        off = _run_all(cases, out, "userspace-off", "  no rehearsal",
+                       lambda case, folder: run_case_lab(case, folder,
+                                                         LabOptions(testbed=name, rehearse_ms=0)))
+    for label, runs in (("with", results), ("without", off)):
+        pooled = np.concatenate([r["overhead"] for r in runs])
+        print(f"  userspace, {label} rehearsals: overhead median {np.median(pooled):.3f} ms, "
+              f"p99 {np.percentile(pooled, 99):.3f} ms")
     return results
 
 

@@ -9,6 +9,13 @@ from typing import Any
 
 import typer
 
+from nmpc_testbed.nodes.rehearsal import DEFAULT_LEAD_S
+
+# The nodes' rehearsal (nodes/rehearsal.py), on serve, client and run.
+REHEARSE = typer.Option(DEFAULT_LEAD_S * 1e3, "--rehearse-ms", min=0,
+                        help="Rehearse the nodes' packet path this long before each packet is "
+                        "due, so it runs on warm caches (0 = never).")
+
 
 class Exit(IntEnum):
     OK = 0

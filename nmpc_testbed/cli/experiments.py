@@ -8,6 +8,7 @@ from pathlib import Path
 
 import typer
 
+from nmpc_testbed.cli.common import REHEARSE as _REHEARSE
 from nmpc_testbed.cli.common import print_json
 
 EXPERIMENT_HELP = ("horizon (Fig. 4), multistep (Fig. 5), sine (Fig. 6), delay (Fig. 7), "
@@ -117,6 +118,7 @@ def run(
     engine: str = typer.Option("auto", "--engine", help="auto, netem or userspace (for a testbed this run brings up)."),
     robot_watchdog_ms: float = typer.Option(None, "--robot-watchdog-ms",
                                             help="The robot's own watchdog on the plant node (default: --watchdog-ms)."),
+    rehearse_ms: float = _REHEARSE,
     as_json: bool = _JSON,
 ) -> int:
     """Run an experiment in the lab: real namespaces, bridge, impairment, UDP, ur-rtde and robot (or mock)."""
@@ -148,7 +150,8 @@ def run(
                 bar.update(task, description=f"lab {experiment}: {case.name} ({i + 1}/{len(cases)})")
                 target = out if len(cases) == 1 else out / case.name
                 opts = LabOptions(testbed=name, robot=robot,
-                                  robot_watchdog_s=robot_watchdog_ms / 1e3 if robot_watchdog_ms else None)
+                                  robot_watchdog_s=robot_watchdog_ms / 1e3 if robot_watchdog_ms else None,
+                                  rehearse_ms=rehearse_ms)
                 rows.append(run_case_lab(case, target, opts,
                                          progress=lambda f, i=i: bar.update(task, completed=i + f)))
     finally:

@@ -7,8 +7,8 @@ from pathlib import Path
 
 import typer
 
+from nmpc_testbed.cli.common import REHEARSE as _REHEARSE
 from nmpc_testbed.cli.common import print_json
-from nmpc_testbed.nodes.rehearsal import DEFAULT_LEAD_S
 
 _CONTROLLER = typer.Option("mpc", "--controller", "-c", help="mpc or pid.")
 _COMPENSATION = typer.Option(None, "--compensation",
@@ -17,9 +17,6 @@ _DT = typer.Option(50.0, "--dt-ms", help="Controller period and MPC step, ms (th
 _KEY = typer.Option(None, "--key", help="Shared key file (make one with `nmpc-testbed keygen`).")
 _RT = typer.Option(0, "--rt-priority", min=0, max=99,
                    help="SCHED_FIFO priority for the node's loop (root; 0 = normal scheduling).")
-_REHEARSE = typer.Option(DEFAULT_LEAD_S * 1e3, "--rehearse-ms", min=0,
-                       help="Rehearse the packet path this long before each packet is due, so it "
-                       "runs on warm caches (0 = never).")
 _INSECURE = typer.Option(False, "--insecure",
                          help="No packet authentication (both nodes must say so). Only on a closed network.")
 

@@ -324,7 +324,9 @@ def run_case_on(bed, case: Case, out: Path, *, robot: str = "mock",
     """Run ``case`` on a bed (where the bridge is: ``LocalBed``, or another host's, as
     the UML box): ``bed.meta()``, ``open(profile)`` (then ``bed.hosts`` and its ``engine``),
     ``apply(forward, backward, source)`` for schedule steps, ``counters()``, ``close()``."""
-    folder = RunFolder.create(out, {**case_meta(case, "lab"), "lab": bed.meta()}, overwrite=True,
+    rehearse_ms = REHEARSE_MS if rehearse_ms is None else rehearse_ms
+    meta = {**case_meta(case, "lab"), "lab": {**bed.meta(), "rehearse_ms": rehearse_ms}}
+    folder = RunFolder.create(out, meta, overwrite=True,
                               min_free_bytes=run_bytes(case.duration_s))
     logs = folder.path / "logs"
     logs.mkdir(exist_ok=True)

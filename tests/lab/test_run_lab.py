@@ -72,6 +72,14 @@ def _check_run_folder(folder, controller: str) -> dict:
         assert untimely or loop[d]["p50"] < 100 + SLACK_MS, loop[d]
     rejected = metrics["counters"]["plant"]["rejected"]
     assert all(v == 0 for k, v in rejected.items() if not k.startswith("accepted"))
+    # Both nodes rehearsed their packet path before most packets (the default). Not in the
+    # UML guest: there the packets' intervals vary by more than half the lead (its one
+    # slow CPU), and the forecast declines, as it should (measured: 47 of 150).
+    assert meta["lab"]["rehearse_ms"] == 1.0
+    if ROBOT == "mock":
+        for node in ("controller", "plant"):
+            assert metrics["counters"][node]["rehearsals"] > 0.5 * DURATION_S / 0.05, (
+                node, metrics["counters"][node]["rehearsals"])
     assert (folder / "response.png").stat().st_size > 10_000
     return {"metrics": metrics, "trace": trace, "untimely": untimely}
 
