@@ -114,12 +114,12 @@ def run_controller(cfg: NodeConfig) -> dict[str, Any]:
         rehearsal = Rehearsal(lambda data: understudy.on_datagram(data, time.time_ns()),
                               cfg.rehearsal_lead_s)
 
-    def started(t0_ns: int) -> None:
+    def motion_starts(t0_ns: int) -> None:
         core.start(t0_ns)
         if understudy is not None:
             understudy.start(t0_ns)
 
-    start = StartTime(cfg, started)
+    start = StartTime(cfg, motion_starts)
     sock = bind_udp(*cfg.bind)
     notes = tune_process(cfg.rt_priority) if cfg.rt_priority else []
     _ready(cfg)
