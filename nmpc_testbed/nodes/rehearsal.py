@@ -84,22 +84,29 @@ class Rehearsal:
         self._last = datagram
         self.forecast.arrived(t_ns)
 
-    def wait_s(self, now_ns: int) -> float | None:
-        """Seconds until the next rehearsal (0: now); None: none planned."""
+    def _planned(self, now_ns: int) -> int | None:
+        """The due time the next rehearsal is for; None: none planned."""
         due = self.forecast.due_ns(now_ns)
         if due is None or self._last is None or due == self._done_for:
+            return None
+        return due
+
+    def wait_s(self, now_ns: int) -> float | None:
+        """Seconds until the next rehearsal (0: now); None: none planned."""
+        due = self._planned(now_ns)
+        if due is None:
             return None
         return max(0.0, (due - self.forecast.lead_ns - now_ns) / 1e9)
 
     def run_if_due(self, now_ns: int) -> bool:
         """Rehearse if it is time; True if it ran. One found late (less than half the
         lead before the packet: the node was busy) is skipped, not run into the packet."""
-        wait = self.wait_s(now_ns)
-        if wait is None or wait > 0:
+        due = self._planned(now_ns)
+        lead = self.forecast.lead_ns
+        if due is None or due - lead > now_ns:
             return False
-        due = self.forecast.due_ns(now_ns)
         self._done_for = due
-        if due - now_ns < self.forecast.lead_ns // 2:
+        if due - now_ns < lead // 2:
             return False
         self._rehearse(self._last)
         self.count += 1
