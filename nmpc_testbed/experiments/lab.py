@@ -78,7 +78,7 @@ class LabLoop:
 
     def __init__(self, testbed: str, case: Case, logs: Path, key: Path, *, robot: str = "mock",
                  duration_s: float | None = None, robot_watchdog_s: float | None = None,
-                 hosts=None, rehearse_ms: float | None = None) -> None:
+                 hosts=None, rehearse_ms: float = REHEARSE_MS) -> None:
         """``hosts``: where the controller and plant hosts are (``.controller``, ``.plant``,
         each with ``.name``, ``.ip`` and ``.netns``); default: the testbed's state file.
         Another source serves a bridge this host does not own (e.g. a UML guest's)."""
@@ -88,7 +88,7 @@ class LabLoop:
         self.state = hosts if hosts is not None else load_state(testbed)
         self.robot = robot
         self.robot_watchdog_s = robot_watchdog_s
-        self.rehearse_ms = REHEARSE_MS if rehearse_ms is None else rehearse_ms
+        self.rehearse_ms = rehearse_ms
         self.t0_ns: int | None = None  # set by ``go`` once every node is ready
         self.t0_file = logs / "t0"
         self.duration_s = case.duration_s if duration_s is None else duration_s
