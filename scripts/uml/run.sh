@@ -54,15 +54,30 @@ if [ ! -f "$shim" ] || [ "$here/xstate-shim.c" -nt "$shim" ]; then
     fi
     mv "$shim.tmp" "$shim"
 fi
+# UML loses a timer interrupt that lands inside its own timer handler; timer-kick
+# (timer-kick.c) sends the kernel a spare one every millisecond so none stays lost.
+kick="$shim_dir/timer-kick"
+if [ ! -f "$kick" ] || [ "$here/timer-kick.c" -nt "$kick" ]; then
+    if ! cc -O2 -Wall -o "$kick.tmp" "$here/timer-kick.c"; then
+        echo "uml: cannot build $here/timer-kick.c (needs gcc and libc6-dev)" >&2
+        exit 125
+    fi
+    mv "$kick.tmp" "$kick"
+fi
 
 # Each run gets its own status file, so concurrent runs do not read each other's.
 mkdir -p "$checkout/.ci"
 rc_file=$(mktemp "$checkout/.ci/uml-XXXXXX.rc")
-trap 'rm -f "$rc_file"' EXIT
+kicker=
+# The kicker ends by itself with the kernel; this is for a kernel that never started.
+trap 'rm -f "$rc_file"; if [ -n "$kicker" ] && jobs -rp | grep -qx "$kicker"; then kill "$kicker"; fi' EXIT
 echo "none" > "$rc_file"
 job=$(printf '%q ' "$@" | base64 -w0)
 
 # UML keeps its memory in a file under TMPDIR; the kernel copies stdin/stdout as con0.
+# The kicker finds the kernel among this shell's descendants and ends when it does.
+"$kick" $$ "$kernel" </dev/null &
+kicker=$!
 status=0
 LD_PRELOAD="$shim" timeout --kill-after=10 "$timeout_s" "$kernel" mem="$mem" root=/dev/root rootfstype=hostfs rootflags=/ ro \
     init="$here/guest-init.sh" con=null con0=fd:0,fd:1 quiet \

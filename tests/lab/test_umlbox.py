@@ -223,3 +223,36 @@ def test_bad_input_is_refused_before_anything_is_made(tmp_path):
         umlbox.UmlBox(name, load_profile("none"), topology=str(virtual))
     assert what_is_left(name) == []
     assert not os.path.exists(umlbox.state_path(name))
+
+
+def _kickers_of(ancestor: int) -> list[int]:
+    kick = str(umlbox.RUN_SH.parent.parents[1] / "build" / "uml" / "timer-kick")
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                args = (entry / "cmdline").read_bytes().split(b"\0")
+            except OSError:
+                continue
+            if len(args) > 1 and args[0].decode() == kick and args[1] == str(ancestor).encode():
+                found.append(int(entry.name))
+    return found
+
+
+def test_the_guest_gets_a_timer_interrupt_every_millisecond():
+    """UML drops a timer interrupt that lands inside its own timer handler; an expired
+    netem release then waits for the next packet (measured: up to 50 ms). run.sh's
+    timer-kick sends the kernel a spare one every millisecond, so none stays lost for
+    longer. The guest counts them; the kicker ends with the guest."""
+    count = "grep 'hr timer' /proc/interrupts"
+    p = subprocess.Popen([str(umlbox.RUN_SH), "--", "sh", "-c", f"{count}; sleep 2; {count}"],
+                         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                         cwd=PROJECT)
+    out, _ = p.communicate(timeout=120)
+    assert p.returncode == 0, out
+    counts = [int(line.split()[1]) for line in out.splitlines() if "hr timer" in line]
+    assert len(counts) == 2, out
+    rate = (counts[1] - counts[0]) / 2.0
+    # An idle guest alone takes a few per second (HZ=100, tickless when idle).
+    assert rate >= 500, f"{rate:.0f} timer interrupts/s in the guest: is timer-kick running?"
+    assert _kickers_of(p.pid) == [], "timer-kick outlived its guest"
