@@ -22,10 +22,11 @@ sch_netem; this host's has none), and the two networks are two namespaces on the
   and the guest answers each. The host rewrites ``heartbeat`` every second; a guest that
   sees it stand still for ``orphan_s`` takes its testbed down and powers off, so a
   killed host process leaves no guest running.
-- netem's releases are guest hrtimers, and UML drops a timer interrupt that lands inside
-  its own timer handler; the expired release then waits for whatever re-arms the clock
-  next (measured: controls 5-50 ms late, about 0.7 % of them). run.sh's ``timer-kick``
-  (scripts/uml/timer-kick.c) sends the kernel a spare one every millisecond.
+- UML loses some of its signals: a timer interrupt that lands inside its own timer
+  handler (an expired netem release then waits for whatever re-arms the clock next) and
+  some SIGIOs (an arriving packet then waits in its TAP for the next packet's). Measured:
+  about 0.7 % of the controls 5-50 ms late. run.sh's ``timer-kick``
+  (scripts/uml/timer-kick.c) sends the kernel a spare SIGALRM and SIGIO every millisecond.
 - The host's objects (the folder, the two namespaces, the guest's processes) are
   recorded in ``/run/nmpc-testbed/<name>.umlbox`` before they are made; ``teardown_box``
   removes exactly those, also after the process that made them was killed.

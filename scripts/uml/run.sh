@@ -54,8 +54,9 @@ if [ ! -f "$shim" ] || [ "$here/xstate-shim.c" -nt "$shim" ]; then
     fi
     mv "$shim.tmp" "$shim"
 fi
-# UML loses a timer interrupt that lands inside its own timer handler; timer-kick
-# (timer-kick.c) sends the kernel a spare one every millisecond so none stays lost.
+# UML loses some of its timer and I/O signals (a netem release or an arriving packet then
+# waits up to 50 ms); timer-kick (timer-kick.c) sends the kernel a spare SIGALRM and
+# SIGIO every millisecond so none stays lost.
 kick="$shim_dir/timer-kick"
 if [ ! -f "$kick" ] || [ "$here/timer-kick.c" -nt "$kick" ]; then
     if ! cc -O2 -Wall -o "$kick.tmp" "$here/timer-kick.c"; then

@@ -1,32 +1,36 @@
 /*
- * Recovers the UML guest's lost timer interrupts: sends the UML kernel a spare SIGALRM
- * every millisecond until it exits.
+ * Recovers the UML guest's lost interrupts: sends the UML kernel a spare SIGIO and a
+ * spare SIGALRM every millisecond until it exits.
  *
- * UML (6.1, and the kernels after it) drops a SIGALRM that arrives while its own timer
- * handler is still running with signals soft-blocked: unblock_signals() in
- * arch/um/os-Linux/signal.c clears the pending bit and, "Do not reenter the handler",
- * does not run it. The one-shot host timer behind the guest's hrtimers is then spent
- * and nothing re-arms it, so an expired guest hrtimer waits for whatever reprograms the
- * clock next. In the UML box this is netem's release of a queued packet. Measured
- * (2,574 controls, 6 runs): 18 released 5-50 ms late, every one with a new packet
- * enqueued on the same netem within 0.3 ms of the time it was due.
+ * In the UML box (nmpc_testbed.lab.umlbox) some packets came out of the guest late,
+ * 5-50 ms beyond their netem delay, about 0.7 % of the controls (2,574 in six runs,
+ * captured at both TAPs on the host). Two kinds, told apart by what cured them:
  *
- * UML takes a spare SIGALRM as it takes a real one: its handler runs hrtimer_interrupt,
- * which runs whatever has expired and re-arms the host timer for the next event. With
- * one every millisecond a lost interrupt costs at most about a millisecond.
+ * - Timer. UML (6.1, and the kernels after it) drops a SIGALRM that arrives while its
+ *   own timer handler is still running with signals soft-blocked: unblock_signals() in
+ *   arch/um/os-Linux/signal.c clears the pending bit and, "Do not reenter the handler",
+ *   does not run it. The one-shot host timer behind the guest's hrtimers is then spent,
+ *   so an expired netem release waits for whatever re-arms the clock next. Every such
+ *   control had a new packet enqueued on the same netem within 0.3 ms of the time it
+ *   was due. A spare SIGALRM runs hrtimer_interrupt, which runs what has expired and
+ *   re-arms the host timer; with SIGALRM alone none was late by 5-46 ms any more.
+ * - Input. A packet waits in its TAP, unread, until the next packet's SIGIO, one
+ *   period later (late by 49.5-49.9 ms; 2 of 3,433 controls with SIGALRM kicks alone,
+ *   8 of 3,432 when the kicks ran at SCHED_FIFO). UML reads every NIC from one epoll
+ *   set on each SIGIO, so a spare one reads the packet. With both kicks, 0 of 3,432
+ *   controls were late by more than 1.02 ms at SCHED_FIFO, and 0 of 3,432 by more than
+ *   0.98 ms at normal priority. Where UML loses the SIGIO is not known.
+ *
+ * UML takes spare signals as it takes real ones: an epoll poll that finds nothing, a
+ * timer interrupt with nothing expired. With one pair every millisecond a lost
+ * interrupt costs at most about a millisecond.
  *
  * usage: timer-kick ANCESTOR_PID KERNEL_BINARY [PERIOD_US]
  *   Finds the UML kernel among ANCESTOR_PID's descendants (the process running
  *   KERNEL_BINARY whose parent does not), waits until it has booted far enough to
  *   take a timer interrupt, then kicks it every PERIOD_US (default 1000) until it
- *   exits, or until ANCESTOR_PID exits before a kernel was found.
- *
- * It stays at normal priority on purpose. Kicked at the guest's SCHED_FIFO priority (the
- * UML box raises it), 8 of 3,432 controls in the box still waited a whole packet period
- * (50 ms); at normal priority, 2 of 3,433. Neither left any 5-46 ms late. A kick at
- * normal priority waits while the loop's real-time processes hold both CPUs, which may
- * be why it lands less often in the guest's packet work; what holds those packets back
- * is not known.
+ *   exits, or until ANCESTOR_PID exits before a kernel was found. It runs at normal
+ *   priority: it needs no more to bound the losses to about a period.
  */
 #define _GNU_SOURCE
 #include <dirent.h>
@@ -198,7 +202,7 @@ int main(int argc, char **argv)
             next = now + period_ns;
         if (exited_within(kfd, next - now))
             return 0;
-        if (pidfd_kill(kfd, SIGALRM) < 0)
+        if (pidfd_kill(kfd, SIGIO) < 0 || pidfd_kill(kfd, SIGALRM) < 0)
             return errno == ESRCH ? 0 : 1;
     }
 }

@@ -241,9 +241,10 @@ def _kickers_of(ancestor: int) -> list[int]:
 
 def test_the_guest_gets_a_timer_interrupt_every_millisecond():
     """UML drops a timer interrupt that lands inside its own timer handler; an expired
-    netem release then waits for the next packet (measured: up to 50 ms). run.sh's
-    timer-kick sends the kernel a spare one every millisecond, so none stays lost for
-    longer. The guest counts them; the kicker ends with the guest."""
+    netem release then waits for whatever re-arms the clock next (measured: up to 50 ms).
+    run.sh's timer-kick sends the kernel a spare one (and a spare SIGIO) every
+    millisecond, so none stays lost for longer. The guest counts the timer interrupts;
+    the kicker ends with the guest."""
     count = "grep 'hr timer' /proc/interrupts"
     p = subprocess.Popen([str(umlbox.RUN_SH), "--", "sh", "-c", f"{count}; sleep 2; {count}"],
                          stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
