@@ -226,7 +226,7 @@ def test_bad_input_is_refused_before_anything_is_made(tmp_path):
 
 
 def _kickers_of(ancestor: int) -> list[int]:
-    kick = str(umlbox.RUN_SH.parent.parents[1] / "build" / "uml" / "timer-kick")
+    kick = str(PROJECT / "build" / "uml" / "timer-kick")
     found = []
     for entry in Path("/proc").iterdir():
         if entry.name.isdigit():
@@ -254,6 +254,6 @@ def test_the_guest_gets_a_timer_interrupt_every_millisecond():
     counts = [int(line.split()[1]) for line in out.splitlines() if "hr timer" in line]
     assert len(counts) == 2, out
     rate = (counts[1] - counts[0]) / 2.0
-    # An idle guest alone takes a few per second (HZ=100, tickless when idle).
+    # An idle guest alone takes about 10 per second (measured; HZ=100, tickless when idle).
     assert rate >= 500, f"{rate:.0f} timer interrupts/s in the guest: is timer-kick running?"
     assert _kickers_of(p.pid) == [], "timer-kick outlived its guest"
