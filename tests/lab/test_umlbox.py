@@ -226,17 +226,9 @@ def test_bad_input_is_refused_before_anything_is_made(tmp_path):
 
 
 def _kickers_of(ancestor: int) -> list[int]:
-    kick = str(PROJECT / "build" / "uml" / "timer-kick")
-    found = []
-    for entry in Path("/proc").iterdir():
-        if entry.name.isdigit():
-            try:
-                args = (entry / "cmdline").read_bytes().split(b"\0")
-            except OSError:
-                continue
-            if len(args) > 1 and args[0].decode() == kick and args[1] == str(ancestor).encode():
-                found.append(int(entry.name))
-    return found
+    kick = [str(PROJECT / "build" / "uml" / "timer-kick"), str(ancestor)]
+    return [int(e.name) for e in Path("/proc").iterdir()
+            if e.name.isdigit() and umlbox._proc_args(int(e.name))[:2] == kick]
 
 
 def test_the_guest_gets_a_timer_interrupt_every_millisecond():
