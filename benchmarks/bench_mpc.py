@@ -347,9 +347,30 @@ def report(w: Workload, mpc: Mpc, osqp_max_iter: int) -> dict[str, float]:
             "err_osqp": err_o, "osqp_max_s": omx / 1e6, "uncertain": uncertain}
 
 
+def host_interruptions(seconds: float = 1.0, gap_s: float = 5e-6) -> tuple[float, float]:
+    """(per second, median length [us]) of the gaps over ``gap_s`` a busy loop sees: the
+    time the host takes a running thread away (its timer tick, a hypervisor's exits). A
+    step of length T meets one with a chance of about T x rate, so where T x rate nears
+    1 %, the p99 of any step is its own time plus such a gap, whatever the solver does."""
+    clock = time.perf_counter
+    gaps = []
+    last = clock()
+    end = last + seconds
+    while last < end:
+        now = clock()
+        if now - last > gap_s:
+            gaps.append(now - last)
+        last = now
+    return len(gaps) / seconds, float(np.median(gaps)) * 1e6 if gaps else 0.0
+
+
 def main() -> list[Goal]:
     load = os.getloadavg()
     print(f"load average at start: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} (2 cores)")
+    rate, gap_us = host_interruptions()
+    print(f"this host took a busy thread away {rate:.0f} times a second (median {gap_us:.1f} us; "
+          f"gaps over 5 us in a 1 s busy loop): a 16 us step meets one with a chance of "
+          f"{rate * 16e-6:.1%}")
     print(f"dt = {DT_S * 1e3:g} ms, N = {HORIZON}")
     default = Mpc.build(JointModel(), DT_S, horizon=HORIZON, solver="daqp")
     osqp = Mpc.build(JointModel(), DT_S, horizon=HORIZON, solver="osqp")

@@ -112,6 +112,7 @@ typedef struct {
     double *lblk;     /* 4n: the block factor's subdiagonal blocks L_k (row-major 2x2) */
     double *nu;       /* 2n: multipliers of the dynamics */
     int one_at_a_time; /* pdas_update: change only the largest (see there) */
+    int stalls;        /* pdas_update: updates that left the number of changes the same */
     int last_changes;  /* how many asked to change in the last update */
 } Joint;
 
@@ -441,6 +442,50 @@ static void hard_bounds(int nc, double c, double *lo, double *hi)
  * nothing changes, every KKT condition holds (to the tolerances) and the answer is exact
  * for that set. PDAS can cycle: after pdas_iter iterations the dual method takes over. */
 
+/* The step a row belongs to (input k, or the state of step k + 1): its variables are
+ * step k's in pdas_solve. */
+HELPER int row_step(int n, int i)
+{
+    return i < n ? i : (i - n) / 2;
+}
+
+/* Which fixed variable of step k's dynamics rows to free (their fixings are dependent):
+ * its input first (the state bounds then set it), then its velocity, its angle, the step
+ * before's; a variable freed before goes after those never freed (the input freed once
+ * and fixed again says the state's fixing was the wrong one). -1 if there is none. */
+HELPER int pdas_release_pick(const Joint *a, int n, int k)
+{
+    const int order[5] = {k, n + 2 * k + 1, n + 2 * k, k > 0 ? n + 2 * k - 1 : -1,
+                          k > 0 ? n + 2 * k - 2 : -1};
+    int best = -1;
+    for (int t = 0; t < 5; t++) {
+        const int i = order[t];
+        if (i >= 0 && a->state[i] != 0 && a->lon[i] != a->hin[i]
+            && (best < 0 || a->released[i] < a->released[best]))
+            best = i;
+    }
+    return best;
+}
+
+/* Free row `best`; the factor is stale from its step on. */
+HELPER void pdas_release_row(Joint *a, int n, int best)
+{
+    a->state[best] = 0;
+    a->released[best]++;
+    const int k_best = row_step(n, best);
+    a->from = k_best < a->from ? k_best : a->from;
+}
+
+/* Free one fixed variable of step k's dynamics rows; 0 if there is none. */
+HELPER int pdas_release(Joint *a, int n, int k)
+{
+    const int best = pdas_release_pick(a, n, k);
+    if (best < 0)
+        return 0;
+    pdas_release_row(a, n, best);
+    return 1;
+}
+
 /* Solve the equality-constrained QP of each joint's current PDAS state, all joints at
  * once: the block factorisation is a chain of n dependent 2x2 steps per joint, and with
  * the joints in the inner loop their chains overlap. Sets each joint's `singular`: -1
@@ -481,6 +526,7 @@ static void pdas_solve(Joint **js, int count, const Plant *pl)
             Joint *a = js[m];
             if (a->singular >= 0 || k < a->from)
                 continue;
+          redo:;
             /* this step's variables: 1 / P_ii if free, and the value they take without
              * the dynamics (their reference, or their bound) */
             const int su = a->state[iu], sq = a->state[iq], sv = a->state[iv];
@@ -514,6 +560,14 @@ static void pdas_solve(Joint **js, int count, const Plant *pl)
             }
             const double det = s00 * s11 - s01 * s01;
             if (!(det > 1e-13 * (s00 * s11)) || !(s00 > 0.0)) {
+                /* a variable of this very step to free: free it and factor the step
+                 * again (the warm start's tail often fixes a dependent pair or two); one
+                 * of the step before: the next iteration, from there */
+                const int r = pdas_release_pick(a, n, k);
+                if (r >= 0 && row_step(n, r) == k) {
+                    pdas_release_row(a, n, r);
+                    goto redo;
+                }
                 a->singular = k;
                 continue;
             }
@@ -548,40 +602,11 @@ static void pdas_solve(Joint **js, int count, const Plant *pl)
     }
 }
 
-/* The step a row belongs to (input k, or the state of step k + 1): its variables are
- * step k's in pdas_solve. */
-HELPER int row_step(int n, int i)
-{
-    return i < n ? i : (i - n) / 2;
-}
-
-/* Free one fixed variable of step k's dynamics rows (their fixings are dependent): its
- * input first (the state bounds then set it), then its velocity, its angle, the step
- * before's; a variable freed before goes after those never freed (the input freed once
- * and fixed again says the state's fixing was the wrong one). 0 if there is none. */
-HELPER int pdas_release(Joint *a, int n, int k)
-{
-    const int order[5] = {k, n + 2 * k + 1, n + 2 * k, k > 0 ? n + 2 * k - 1 : -1,
-                          k > 0 ? n + 2 * k - 2 : -1};
-    int best = -1;
-    for (int t = 0; t < 5; t++) {
-        const int i = order[t];
-        if (i >= 0 && a->state[i] != 0 && a->lon[i] != a->hin[i]
-            && (best < 0 || a->released[i] < a->released[best]))
-            best = i;
-    }
-    if (best < 0)
-        return 0;
-    a->state[best] = 0;
-    a->released[best]++;
-    const int k_best = row_step(n, best);
-    a->from = k_best < a->from ? k_best : a->from;
-    return 1;
-}
-
 /* One PDAS update of a solved joint: fix every free variable beyond a bound, free every
- * fixed one whose multiplier has the wrong sign; once their number stops falling (PDAS
- * may be cycling), only the largest of them, from then on (which stops most cycles).
+ * fixed one whose multiplier has the wrong sign; once their number rises, or twice stays
+ * the same (PDAS may be cycling), only the largest of them, from then on (which stops
+ * most cycles). A switching point of a bang-bang plan moving back by a step per update
+ * keeps the number the same; all at once, it moves a step per iteration, not per two.
  * Returns how many asked to change (0: every KKT condition holds to tol, in the scaled
  * rows' units). */
 static int pdas_update(Joint *a, const Plant *pl, double tol)
@@ -628,8 +653,8 @@ static int pdas_update(Joint *a, const Plant *pl, double tol)
                 pick = i, pick_state = to, pick_size = size;
         }
     }
-    /* all at once while their number falls, then only the largest, from then on */
-    if (changes >= a->last_changes)
+    /* all at once until then, then only the largest, from then on */
+    if (changes > a->last_changes || (changes == a->last_changes && ++a->stalls >= 2))
         a->one_at_a_time = 1;
     a->last_changes = changes;
     const int apply = a->one_at_a_time ? (pick >= 0) : changes;
@@ -670,6 +695,7 @@ static int pdas(Joint **js, int count, const Plant *pl, double tol, Counts *coun
         }
         a->from = 0;
         a->one_at_a_time = 0;
+        a->stalls = 0;
         a->last_changes = 3 * n + 1;
     }
     int settled = 0; /* js[0..settled) settled, js[settled..active) still iterating */

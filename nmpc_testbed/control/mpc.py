@@ -744,10 +744,14 @@ class Mpc:
             memory = None
         if not math.isfinite(t_s):
             return self._invalid(range(N_JOINTS), "non-finite time", start, memory)
-        if memory is None or not math.isfinite(memory.t_s):
+        shift = (step_index(t_s, memory.t_s, self.dt_s)
+                 if memory is not None and math.isfinite(memory.t_s) else -2)
+        if shift < -1:
+            # none, or from more than a step after this one (time set back, another
+            # loop's): its active set says nothing of this state's
             warm, shift = None, -1
         else:
-            warm, shift = memory.warm, max(0, step_index(t_s, memory.t_s, self.dt_s))
+            warm, shift = memory.warm, max(0, shift)
         u, warm, status, failed, detail = self._backend.solve(x0, reference, warm, shift)
         if failed is None and max(status) <= 1:
             return self._optimal(t_s, u, warm, start, detail)

@@ -430,6 +430,21 @@ def test_memory_of_another_kind_is_ignored(daqp: Mpc) -> None:
     np.testing.assert_allclose(a.u_sequence, c.u_sequence, atol=1e-12)
 
 
+def test_a_memory_from_a_later_time_is_no_warm_start(daqp: Mpc) -> None:
+    """A loop started again with the last run's memory (time set back): the step starts
+    cold, as with none, instead of from an active set made for another state."""
+    states = closed_loop_states(daqp, lambda t: hold_reference(np.array([5.5, -5, 4.5, -4, 3.5, -3])),
+                                np.zeros((6, 2)), 40)
+    memory = None
+    for t, x, ref in states:
+        memory = daqp.step(t, x, ref, memory).memory
+    t0, x0, ref0 = states[0]
+    stale = daqp.step(t0, x0, ref0, memory)
+    cold = daqp.step(t0, x0, ref0, None)
+    assert stale.detail == cold.detail
+    np.testing.assert_array_equal(stale.u_sequence, cold.u_sequence)
+
+
 def test_results_cannot_be_changed_through_the_memory(daqp: Mpc) -> None:
     st = daqp.step(0.0, np.zeros((6, 2)), hold_reference(np.full(6, 0.01)), None)
     with pytest.raises(ValueError):
