@@ -12,14 +12,16 @@ plant samples it (0-2 ms, fixed for a run); under 50/250 ms the MPC's RSS moves 
 40 % between phases (sim), more than the tolerance. So each case runs ``LAB_RUNS`` times in
 the lab (each a new phase), and the sim side is the mean over the phases (the sim at
 state ages spread evenly over one tick). The goal is on the ratio of the two means; each
-lab run is printed beside the sim at its own measured state age.
+lab run is printed beside its twin (below).
 
 Loss runs (issue 15, paired randomness): no loss, 5/10/20 % forward, the same backward,
 and 100/100 ms + 5 % each way. Each runs ``LAB_RUNS`` times in the lab with seeds 0, 1, 2;
 its sim twin has the same seed (so, on the userspace engine, the same loop packets lost:
-``nmpc_testbed.network.pairing``) and the lab run's own measured state age. The goal is on the
-ratio of the mean lab RSS to the mean of its twins; printed beside each pair: its ratio,
-and how many loop packets met the same fate in both (lost or not).
+``nmpc_testbed.network.pairing``) and replays the lab run's own timing
+(``labrun.twin_timing``: its robot state age, how long before each mark the plant sampled,
+and the hosts' transit each way, all medians the run measured). The goal is on the ratio
+of the mean lab RSS to the mean of its twins; printed beside each pair: its ratio, and how
+many loop packets met the same fate in both (lost or not).
 
 ``NMPC_BENCH_AGREEMENT_CASES=delay`` or ``loss``: only those cases (default both).
 """
@@ -40,7 +42,7 @@ from nmpc_testbed.config.profiles import load_profile
 from nmpc_testbed.config.topology import load_topology
 from nmpc_testbed.experiments import catalog
 from nmpc_testbed.experiments.bed import LabOptions
-from nmpc_testbed.experiments.labrun import run_case_lab
+from nmpc_testbed.experiments.labrun import run_case_lab, twin_timing
 from nmpc_testbed.experiments.runner import run_case_sim
 
 CASES = [("paper-100-100", "100/100 ms"), ("split-f050-b250", "50/250 ms")]
@@ -61,12 +63,17 @@ def sim_rss(case, state_age_s: float) -> float:
     return run_case_sim(case, None, robot_state_age_s=state_age_s)["rss_rad2"]
 
 
-def _state_age_s(folder: Path, tick_s: float) -> float | None:
-    """The run's median robot state age, within the one tick the sim can model (its
-    transit can put it a little beyond)."""
-    loop = json.loads((folder / "metrics.json").read_text()).get("extra", {}).get("loop", {})
-    age_ms = (loop.get("robot_state_age_ms") or {}).get("p50")
-    return None if age_ms is None else min(max(age_ms / 1e3, 0.0), tick_s)
+def _timing_text(timing: dict) -> str:
+    """The twin's replayed timing, in ms."""
+    parts = []
+    if "robot_state_age_s" in timing:
+        parts.append(f"state age {timing['robot_state_age_s'] * 1e3:.2f}")
+    if "sample_lead_s" in timing:
+        parts.append(f"sample lead {timing['sample_lead_s'] * 1e3:.2f}")
+    if "transit_s" in timing:
+        f, b = timing["transit_s"]
+        parts.append(f"transit {f * 1e3:.2f} fwd / {b * 1e3:.2f} bwd")
+    return ", ".join(parts) + " ms" if parts else "nothing measured"
 
 
 def _same_fates(lab: Path, sim: Path) -> tuple[int, int]:
@@ -90,7 +97,8 @@ def _same_fates(lab: Path, sim: Path) -> tuple[int, int]:
 
 
 def loss_goals(exp, out: Path) -> list[Goal]:
-    """The paired loss cases: 3 seeds each, lab against its sim twin at its state age."""
+    """The paired loss cases: 3 seeds each, lab against its sim twin, which replays the
+    run's own timing (``labrun.twin_timing``)."""
     goals = []
     for profile_name, label in LOSS_CASES:
         profile = load_profile(profile_name)
@@ -102,17 +110,16 @@ def loss_goals(exp, out: Path) -> list[Goal]:
                 case = replace(ctl_case, seed=seed, labels={**ctl_case.labels, "seed": seed})
                 folder = out / f"lab-{profile_name}-{case.name}-{seed}"
                 lab = run_case_lab(case, folder, LabOptions(testbed=TESTBED))
-                age = _state_age_s(folder, case.settings.robot_period_s)
+                timing = twin_timing(folder, case)
                 twin = out / f"sim-{profile_name}-{case.name}-{seed}"
-                sim = run_case_sim(case, twin, robot_state_age_s=age)
+                sim = run_case_sim(case, twin, **timing)
                 labs.append(lab.get("rss_rad2", float("nan")))
                 sims.append(sim["rss_rad2"])
                 both, same = _same_fates(folder, twin)
                 paired = json.loads((folder / "meta.json").read_text()).get("network", {})
                 print(f"  {ctl} {label}, seed {seed}: lab RSS {labs[-1]:.4g} (status "
                       f"{lab.get('status')}, stopped {lab.get('stopped_fraction', 0):.1%}), sim "
-                      f"twin {sims[-1]:.4g} at state age "
-                      f"{'-' if age is None else f'{age * 1e3:.2f} ms'}: lab/sim "
+                      f"twin {sims[-1]:.4g} ({_timing_text(timing)}): lab/sim "
                       f"{labs[-1] / sims[-1]:.3f}; same fate {same}/{both} loop packets"
                       f" (paired: {paired.get('paired')})")
             ratio = float(np.mean(labs) / np.mean(sims))
@@ -151,9 +158,9 @@ def main() -> list[Goal]:
                     folder = out / f"lab-{profile_name}-{case.name}-{i}"
                     lab = run_case_lab(case, folder, LabOptions(testbed=TESTBED))
                     labs.append(lab.get("rss_rad2", float("nan")))
-                    age = _state_age_s(folder, case.settings.robot_period_s)
-                    own = (f"sim at its state age {age * 1e3:.2f} ms: RSS {sim_rss(case, age):.4g}"
-                           if age is not None else "no state age measured")
+                    timing = twin_timing(folder, case)
+                    own = (f"its twin ({_timing_text(timing)}): RSS "
+                           f"{run_case_sim(case, None, **timing)['rss_rad2']:.4g}")
                     overhead = lab.get("loop_overhead_median_ms")
                     print(f"  lab run {i + 1}: RSS {labs[-1]:.4g} (status {lab.get('status')}, "
                           f"stopped {lab.get('stopped_fraction', 0):.1%}, loop overhead median "

@@ -10,8 +10,9 @@ is a ratio), or on the metric itself where it is a time or a slope. How sure a v
 - a point without (delays only) in sim: the sim is deterministic there, so its one run
   is exact (no spread; seeds would all give the same run);
 - such a point in the lab: one run, whose spread is the lab's own noise, measured on
-  every lab run against its sim twin (the same case, seed and robot state age; the
-  spread of log(lab / twin) around its mean: ``LabNoise``).
+  every lab run against its sim twin (the same case and seed, replaying the run's own
+  timing, ``labrun.twin_timing``; the spread of log(lab / twin) around its mean:
+  ``LabNoise``).
 
 Two points with the same seeds are compared seed by seed (paired); otherwise their
 standard errors add (Welch). A comparison *holds* if its 95 % interval lies wholly on

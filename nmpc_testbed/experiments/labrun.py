@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import errno
 import json
+import math
 import os
 import shutil
 import signal
@@ -421,7 +422,7 @@ def _finish(folder: RunFolder, case: Case, t0_ns: int, status: str, error: str |
     for name in ("controller.csv", "plant.csv"):
         if (logs / name).exists():
             shutil.copyfile(logs / name, folder.path / name)
-    loop = loop_report(run_logs, case)
+    loop = loop_report(run_logs, case, t0_ns)
     ref = load_reference(case.motion)
     metrics = score(trace, ref, extra={"loop": loop})
     scores = {**metrics.as_dict(), "counters": _node_counters(logs), "engine_counters": counters}
@@ -534,11 +535,14 @@ def robot_state_age_ms(logs: Path | RunLogs) -> np.ndarray | None:
     return (sampled[exact] - made[i[exact]]) / 1e6
 
 
-def loop_report(logs: Path | RunLogs, case: Case) -> dict[str, Any]:
+def loop_report(logs: Path | RunLogs, case: Case, t0_ns: int | None = None) -> dict[str, Any]:
     """What the loop itself added, and what the network did, from the nodes' stamps.
 
     overhead = (control applied at the plant) - (sample time of the state it came from)
                - (configured forward delay + configured backward delay)
+
+    With ``t0_ns`` also ``sample_lead_ms``: how long before the next state-period mark of
+    the motion's time (t0 + k x period) the states the controller got were sampled.
     """
     logs = RunLogs.of(logs)
     out: dict[str, Any] = {}
@@ -557,7 +561,54 @@ def loop_report(logs: Path | RunLogs, case: Case) -> dict[str, Any]:
     if c is not None and c["t_recv_ns"].size:
         out["backward_delay_ms"] = percentiles(c["state_age_s"] * 1e3, (1, 50, 99))
         out["solve_time_us"] = percentiles(c["solve_time_us"], (50, 99))
+        if t0_ns is not None:
+            period_ns = round(case.settings.ticks_per_state * case.settings.robot_period_s * 1e9)
+            lead_ns = (t0_ns - c["sample_time_ns"].astype(np.int64)) % period_ns
+            out["sample_lead_ms"] = percentiles(lead_ns / 1e6, (1, 50, 99))
     out["configured"] = {"forward": impairment_to_table(case.profile.forward),
                          "backward": impairment_to_table(case.profile.backward)}
     return out
 
+
+
+
+def _constant_delay_s(imp) -> float | None:
+    """The direction's delay if it is one constant (what a twin's transit is taken from),
+    else None."""
+    if imp.delay_source is not None or imp.jitter_s > 0:
+        return None
+    return imp.delay_s
+
+
+def twin_timing(folder: Path, case: Case) -> dict[str, Any]:
+    """What a lab run's sim twin replays of the run's own timing, as keywords of
+    ``runner.run_case_sim``, from the run's ``metrics.json`` (medians of its loop report):
+    the robot state age (within one tick), the sample lead (within one state period),
+    and per direction the transit beyond the configured delay: backward, the states'
+    age on arrival at the controller; forward, the rest of the loop's overhead (the
+    controller's time to answer, the stacks, the plant's apply). A direction whose delay
+    is not one constant gets no transit (its median says nothing of the hosts). Keys
+    the run did not measure are left out (the sim's defaults)."""
+    try:
+        loop = json.loads((folder / "metrics.json").read_text()).get("extra", {}).get("loop", {})
+    except (OSError, ValueError):
+        return {}
+
+    def p50_s(key: str) -> float | None:
+        v = (loop.get(key) or {}).get("p50")
+        return None if v is None or not math.isfinite(v) else v / 1e3
+
+    s = case.settings
+    period_s = s.ticks_per_state * s.robot_period_s
+    out: dict[str, Any] = {}
+    if (age := p50_s("robot_state_age_ms")) is not None:
+        out["robot_state_age_s"] = min(max(age, 0.0), s.robot_period_s)
+    if (lead := p50_s("sample_lead_ms")) is not None:
+        out["sample_lead_s"] = min(max(lead, 0.0), period_s * (1 - 1e-9))
+    back, overhead = p50_s("backward_delay_ms"), p50_s("overhead_ms")
+    fwd_delay = _constant_delay_s(case.profile.forward)
+    back_delay = _constant_delay_s(case.profile.backward)
+    if back is not None and overhead is not None and fwd_delay is not None and back_delay is not None:
+        b = max(back - back_delay, 0.0)
+        out["transit_s"] = (max(overhead - b, 0.0), b)
+    return out

@@ -254,36 +254,29 @@ def _summarise(sec: Section) -> None:
     plot_experiment(sec.folder)
 
 
-def _state_age_s(folder: Path, tick_s: float) -> float | None:
-    """A lab run's median robot state age, within the one tick the sim models."""
-    try:
-        loop = json.loads((folder / "metrics.json").read_text()).get("extra", {}).get("loop", {})
-    except (OSError, ValueError):
-        return None
-    age_ms = (loop.get("robot_state_age_ms") or {}).get("p50")
-    return None if age_ms is None else min(max(age_ms / 1e3, 0.0), tick_s)
-
-
-def _twin(case: Case, folder: str, age_s: float | None) -> dict[str, Any]:
+def _twin(case: Case, folder: str, timing: dict[str, Any]) -> dict[str, Any]:
     from nmpc_testbed.experiments.runner import run_case_sim
 
-    row = run_case_sim(case, Path(folder), robot_state_age_s=age_s)
+    row = run_case_sim(case, Path(folder), **timing)
     atomic_write_json(Path(folder) / "row.json", {"case_id": case_id(case), "row": row})
     return row
 
 
 def _twins(lab: list[Section], out: Path, jobs: int | None, tell: Callable[[str], None]) -> list[Section]:
-    """Each lab run's sim twin, at the run's robot state age, into ``<experiment>/sim-twin``."""
+    """Each lab run's sim twin, replaying the run's own timing (``labrun.twin_timing``),
+    into ``<experiment>/sim-twin``."""
+    from nmpc_testbed.experiments.labrun import twin_timing
+
     sections = []
     with ProcessPoolExecutor(max_workers=jobs or os.cpu_count() or 1) as pool:
         futures = []
         for sec in lab:
             for c in sec.cases:
                 folder = sec.folder / "sim-twin" / c.name
-                age = _state_age_s(sec.folder / c.name, c.settings.robot_period_s)
+                timing = twin_timing(sec.folder / c.name, c)
                 done = finished_row(folder, c)
                 futures.append(done if done is not None
-                               else pool.submit(_twin, c, str(folder), age))
+                               else pool.submit(_twin, c, str(folder), timing))
         rows = iter([f if isinstance(f, dict) else f.result() for f in futures])
         tell("sim twins done")
         for sec in lab:

@@ -73,9 +73,12 @@ def write_fates(folder: RunFolder, fates: dict[str, list]) -> None:
 
 
 def run_case_sim(case: Case, out: Path | None, *, plot: bool = False,
-                 robot_state_age_s: float | None = None) -> dict[str, Any]:
+                 robot_state_age_s: float | None = None, sample_lead_s: float = 0.0,
+                 transit_s: tuple[float, float] = (0.0, 0.0)) -> dict[str, Any]:
     """Simulate ``case``; with ``out``, write its run folder. Returns the summary row.
-    ``robot_state_age_s``: the sim's model of it (default ``ROBOT_STATE_AGE_S``)."""
+    ``robot_state_age_s``: the sim's model of it (default ``ROBOT_STATE_AGE_S``);
+    ``sample_lead_s``, ``transit_s``: the hosts' timing a lab run's twin replays (see
+    ``simulate.simulate`` and ``labrun.twin_timing``)."""
     from nmpc_testbed.experiments.simulate import ROBOT_STATE_AGE_S, simulate
 
     if robot_state_age_s is None:
@@ -86,14 +89,17 @@ def run_case_sim(case: Case, out: Path | None, *, plot: bool = False,
     cpu0, wall0 = time.process_time(), time.perf_counter()
     try:
         result = simulate(ref, case.profile, case.settings, duration_s=case.duration_s,
-                          seed=case.seed, robot_state_age_s=robot_state_age_s)
+                          seed=case.seed, robot_state_age_s=robot_state_age_s,
+                          sample_lead_s=sample_lead_s, transit_s=transit_s)
     except BaseException:
         if folder:
             folder.finish("partial", error="interrupted or failed during simulation")
         raise
     cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
     metrics = score(result.trace, ref, extra={"sim_cpu_s": cpu, "sim_wall_s": wall,
-                                              "robot_state_age_s": robot_state_age_s})
+                                              "robot_state_age_s": robot_state_age_s,
+                                              "sample_lead_s": sample_lead_s,
+                                              "transit_s": list(transit_s)})
     scores = {**metrics.as_dict(), "counters": result.counters,
               "controller_status": result.status_counts, "clock": result.clock}
     row = summary_row(case_meta(case, "sim"), scores)

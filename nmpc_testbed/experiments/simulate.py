@@ -26,10 +26,12 @@ channel with its key (kind, and state periods from t = 0), drawn from streams se
 ``seed``, so a lab run with the same seed on the userspace engine loses and delays the
 same packets; background datagrams draw from the channels' own streams.
 ``SimResult.fates`` has each loop packet's fate (``channel.FATE_COLUMNS``). A trace's
-zero is t = 0.
+zero is the motion's (t = 0).
 
 Timeline: the loop runs from ``-warmup_s`` (robot at rest, reference at its start) so
-it is closed before the reference moves at t = 0; the trace covers [0, duration].
+it is closed before the reference moves at t = 0; the trace covers [0, duration]. The
+samples fall on the marks t = k x state period, or ``sample_lead_s`` before them (a lab
+run's twin: its plant node samples ahead of the marks).
 Within a tick, every packet due by then is delivered first (in release order; the
 controller answers at the packet's own arrival time), then the plant applies its
 command for the tick and, every state period, samples and sends the state.
@@ -147,20 +149,38 @@ def _flip_bit(data: bytes, rng: random.Random) -> bytes:
 def simulate(reference: Reference, profile: Profile, settings: LoopSettings, *,
              duration_s: float, seed: int = 0, warmup_s: float = WARMUP_S,
              controller=None, skip_idle_ticks: bool = True,
-             robot_state_age_s: float = ROBOT_STATE_AGE_S) -> SimResult:
+             robot_state_age_s: float = ROBOT_STATE_AGE_S, sample_lead_s: float = 0.0,
+             transit_s: tuple[float, float] = (0.0, 0.0)) -> SimResult:
     """Run the loop. ``skip_idle_ticks=False`` steps every tick one by one (the slow,
     obvious way; the tests check that skipping gives the same trace).
-    ``robot_state_age_s``: how old the state the plant samples is, 0 to one robot tick."""
+
+    What the lab's hosts add, for a lab run's twin (``labrun.twin_timing``; all 0 by
+    default: the loop as the model alone makes it):
+    - ``robot_state_age_s``: how old the state the plant samples is, 0 to one robot tick;
+    - ``sample_lead_s``: the plant samples this long before each state-period mark of the
+      motion's time (0 to one state period; the lab's plant node: one to two ticks);
+    - ``transit_s``: (forward, backward) added to every packet's delay in that direction:
+      the hosts' stacks, and forward also the controller's own time to answer (the sim's
+      answers at once)."""
     if not 0.0 <= robot_state_age_s <= settings.robot_period_s:
         raise ValueError(f"robot_state_age_s must be within 0..{settings.robot_period_s:g} s "
                          f"(one robot tick), got {robot_state_age_s!r}")
+    period_s = settings.ticks_per_state * settings.robot_period_s
+    if not 0.0 <= sample_lead_s < period_s:
+        raise ValueError(f"sample_lead_s must be within 0..{period_s:g} s (one state period), "
+                         f"got {sample_lead_s!r}")
+    if len(transit_s) != 2 or not all(0.0 <= x < 1.0 for x in transit_s):
+        raise ValueError(f"transit_s must be (forward, backward) in 0..1 s, got {transit_s!r}")
     rng = random.Random(seed)
     key = rng.randbytes(32)
     tick_ns = round(settings.robot_period_s * 1e9)
     # The state the plant reads lies this far from the robot's current tick toward its last.
     lag = robot_state_age_s / settings.robot_period_s
     t_start_ns = -round(warmup_s * 1e9)
-    n_ticks = round((duration_s + warmup_s) * 1e9 / tick_ns) + 1
+    # The motion's time zero: the samples (on the ticks of every state period from 0)
+    # fall sample_lead_s before its marks.
+    t0_ns = round(sample_lead_s * 1e9)
+    n_ticks = round((t0_ns + duration_s * 1e9 - t_start_ns) / tick_ns) + 1
     now = [t_start_ns]
 
     def clock() -> int:
@@ -171,7 +191,7 @@ def simulate(reference: Reference, profile: Profile, settings: LoopSettings, *,
         settings, controller or make_controller(settings), reference,
         wire.Encoder(key, session=rng.getrandbits(63)),
         wire.Decoder(key, max_age_ns=age, max_future_ns=age),
-        t0_ns=0, clock_ns=clock, own_time=True)
+        t0_ns=t0_ns, clock_ns=clock, own_time=True)
     plant = PlantCore(settings, wire.Encoder(key, session=rng.getrandbits(63)),
                       wire.Decoder(key, max_age_ns=age, max_future_ns=age))
     robot = SimulatedRobot()
@@ -180,11 +200,13 @@ def simulate(reference: Reference, profile: Profile, settings: LoopSettings, *,
     forward, backward = resolve_limits(profile.forward, profile.backward, pps)
     channels = {"forward": Channel(forward, seed=rng.getrandbits(32)),
                 "backward": Channel(backward, seed=rng.getrandbits(32))}
-    run_clock = RunClock.for_loop(seed, 0, settings)
+    run_clock = RunClock.for_loop(seed, t0_ns, settings)
     for name, ch in channels.items():
         ch.pair(seed, name)
         ch.record_fates()
-    schedule = [(round(st.at_s * 1e9), st) for st in profile.schedule]
+        ch.start_trace(t0_ns / 1e9)
+    transit_ns = {"forward": round(transit_s[0] * 1e9), "backward": round(transit_s[1] * 1e9)}
+    schedule = [(t0_ns + round(st.at_s * 1e9), st) for st in profile.schedule]
     in_flight: list[_InFlight] = []
     order = 0
     background = background_packets(profile, t_start_ns, t_start_ns + n_ticks * tick_ns, seed=seed)
@@ -202,10 +224,10 @@ def simulate(reference: Reference, profile: Profile, settings: LoopSettings, *,
         for d in channels[direction].offer(at_ns / 1e9, len(data) + UDP_OVERHEAD_BYTES, key):
             payload = _flip_bit(data, rng) if d.corrupted else data
             order += 1
-            heapq.heappush(in_flight, _InFlight(max(at_ns, round(d.release_s * 1e9)), order,
-                                                direction, payload))
+            release_ns = max(at_ns, round(d.release_s * 1e9)) + transit_ns[direction]
+            heapq.heappush(in_flight, _InFlight(release_ns, order, direction, payload))
 
-    first_trace = round(warmup_s * 1e9 / tick_ns)
+    first_trace = -(-(t0_ns - t_start_ns) // tick_ns)  # the first tick at or after t0
     n_trace = n_ticks - first_trace
     t_arr = np.empty(n_trace)
     q_arr = np.empty((n_trace, 6))
@@ -286,7 +308,7 @@ def simulate(reference: Reference, profile: Profile, settings: LoopSettings, *,
             a0 = max(lo, 0)
             sl = slice(a0 - lo, n)
             ts = t_start_ns + np.arange(k + (a0 - lo), next_k) * tick_ns
-            t_arr[a0:hi] = ts / 1e9
+            t_arr[a0:hi] = (ts - t0_ns) / 1e9
             q_arr[a0:hi] = q_ticks[sl]
             qd_arr[a0:hi] = qd_ticks[sl]
             u_arr[a0:hi] = 0.0 if cmd.stop else cmd.u_rad_s2

@@ -258,3 +258,41 @@ def test_a_queue_limit_left_unset_is_the_lab_engines_one():
     assert auto.counters["channel_forward"]["dropped_limit"] == 0
     fixed = simulate(Sine(), busy(limit_packets=1000), LoopSettings(), duration_s=1.5, seed=1)
     assert fixed.counters["channel_forward"]["dropped_limit"] > 0
+
+
+def test_a_twin_samples_ahead_of_the_marks_and_adds_the_hosts_transit():
+    """A lab run's twin: the plant samples 3 ms before each mark of the motion's time, and
+    every packet takes 0.4 ms more forward and 0.3 ms more backward than the channel."""
+    r = simulate(Sine(), EMPTY_PROFILE, LoopSettings(), duration_s=2, sample_lead_s=0.003,
+                 transit_s=(0.0004, 0.0003))
+    c, tr = r.controller_columns, r.trace
+    period_ns = 50_000_000
+    lead_ns = (3_000_000 - c["sample_time_ns"].astype(np.int64)) % period_ns
+    assert np.all(lead_ns == 3_000_000)
+    np.testing.assert_allclose(c["state_age_s"], 0.0003, atol=1e-9)
+    # The trace is on the motion's time: from 0 to the end, a tick apart.
+    assert tr.t_s[0] >= 0.0 and tr.t_s[0] < 0.002
+    assert abs(tr.t_s[-1] - 2.0) < 0.002
+    np.testing.assert_allclose(np.diff(tr.t_s), 0.002, atol=1e-9)
+    # A control acts no sooner than both transits after the state it came from.
+    applied = tr.control_age_s[np.isfinite(tr.control_age_s)]
+    assert applied.size and applied.min() >= 0.0007 - 1e-9
+
+
+def test_without_the_hosts_timing_a_twin_is_the_plain_sim():
+    a = simulate(Sine(), EMPTY_PROFILE, LoopSettings(), duration_s=2)
+    b = simulate(Sine(), EMPTY_PROFILE, LoopSettings(), duration_s=2, sample_lead_s=0.0,
+                 transit_s=(0.0, 0.0))
+    assert np.array_equal(a.trace.t_s, b.trace.t_s)
+    assert np.array_equal(a.trace.q_rad, b.trace.q_rad)
+
+
+@pytest.mark.parametrize("kwargs, field", [
+    ({"sample_lead_s": 0.05}, "sample_lead_s"),
+    ({"sample_lead_s": -0.001}, "sample_lead_s"),
+    ({"transit_s": (0.001,)}, "transit_s"),
+    ({"transit_s": (-0.001, 0.0)}, "transit_s"),
+])
+def test_a_twin_timing_out_of_range_is_refused(kwargs, field):
+    with pytest.raises(ValueError, match=field):
+        simulate(Sine(), EMPTY_PROFILE, LoopSettings(), duration_s=1, **kwargs)
