@@ -557,6 +557,11 @@ def loop_report(logs: Path | RunLogs, case: Case, t0_ns: int | None = None) -> d
     age = robot_state_age_ms(logs)
     if age is not None:
         out["robot_state_age_ms"] = percentiles(age, (1, 50, 99))
+        # What the sim can model, one age within a tick: where the robot's stream packet
+        # of the tick has sometimes not arrived yet the ages are two bunches a tick apart,
+        # and their mean within the tick says more than either bunch's median.
+        tick_ms = case.settings.robot_period_s * 1e3
+        out["robot_state_age_ms"]["mean_in_tick"] = float(np.mean(np.minimum(age, tick_ms)))
     c = logs.optional("controller.csv")
     if c is not None and c["t_recv_ns"].size:
         out["backward_delay_ms"] = percentiles(c["state_age_s"] * 1e3, (1, 50, 99))
@@ -582,8 +587,9 @@ def _constant_delay_s(imp) -> float | None:
 
 def twin_timing(folder: Path, case: Case) -> dict[str, Any]:
     """What a lab run's sim twin replays of the run's own timing, as keywords of
-    ``runner.run_case_sim``, from the run's ``metrics.json`` (medians of its loop report):
-    the robot state age (within one tick), the sample lead (within one state period),
+    ``runner.run_case_sim``, from the run's ``metrics.json`` (its loop report): the robot
+    state age (the mean of the ages within one tick; a run before that was logged: the
+    median), and medians of the rest: the sample lead (within one state period),
     and per direction the transit beyond the configured delay: backward, the states'
     age on arrival at the controller; forward, the rest of the loop's overhead (the
     controller's time to answer, the stacks, the plant's apply). A direction whose delay
@@ -601,8 +607,10 @@ def twin_timing(folder: Path, case: Case) -> dict[str, Any]:
     s = case.settings
     period_s = s.ticks_per_state * s.robot_period_s
     out: dict[str, Any] = {}
-    if (age := p50_s("robot_state_age_ms")) is not None:
-        out["robot_state_age_s"] = min(max(age, 0.0), s.robot_period_s)
+    age = (loop.get("robot_state_age_ms") or {})
+    age_ms = age.get("mean_in_tick", age.get("p50"))
+    if age_ms is not None and math.isfinite(age_ms):
+        out["robot_state_age_s"] = min(max(age_ms / 1e3, 0.0), s.robot_period_s)
     if (lead := p50_s("sample_lead_ms")) is not None:
         out["sample_lead_s"] = min(max(lead, 0.0), period_s * (1 - 1e-9))
     back, overhead = p50_s("backward_delay_ms"), p50_s("overhead_ms")

@@ -34,6 +34,12 @@ def test_a_twin_replays_the_runs_medians(tmp_path):
     assert t["transit_s"] == pytest.approx((0.00045, 0.00025))
 
 
+def test_a_twin_takes_the_mean_age_within_a_tick_where_the_run_logged_it(tmp_path):
+    case = _case()
+    _metrics(tmp_path, {"robot_state_age_ms": {"p50": 0.3, "mean_in_tick": 1.1}})
+    assert twin_timing(tmp_path, case)["robot_state_age_s"] == pytest.approx(0.0011)
+
+
 def test_a_twin_takes_no_transit_from_a_random_delay_and_nothing_from_no_metrics(tmp_path):
     case = _case(forward__delay_ms=100, forward__jitter_ms=10)
     _metrics(tmp_path, {"robot_state_age_ms": {"p50": 3.5}, "backward_delay_ms": {"p50": 0.3},
@@ -55,3 +61,25 @@ def test_the_loop_report_says_how_long_before_the_marks_the_states_were_sampled(
     report = loop_report(tmp_path, case, t0)
     assert report["sample_lead_ms"]["p50"] == pytest.approx(2.6)
     assert "sample_lead_ms" not in loop_report(tmp_path, case)  # without t0, none
+
+
+def test_the_loop_report_has_the_mean_state_age_within_one_tick(tmp_path):
+    """Ages of 0.7 ms, and of 2.7 ms every third sample (the robot's packet of the tick
+    not yet there): the sim models one age within a tick, so 2.7 counts as 2.0."""
+    from nmpc_testbed.nodes.client import TICK_COLUMNS
+    from nmpc_testbed.robot.urmock.trace import TraceWriter
+
+    trace = TraceWriter(tmp_path / "robot-trace.csv")
+    ticks = [(10.0 + 0.002 * k, 5_000_000_000 + 2_000_000 * k) for k in range(31)]
+    for robot_t, mono in ticks:
+        trace.add(robot_t, mono, [0.0] * 6, [0.0] * 6)
+    trace.close()
+    plant = Log(TICK_COLUMNS, tmp_path / "plant.csv")
+    for k in range(1, 31):
+        seen = k - 1 if k % 3 == 0 else k
+        plant.append(0, ticks[k][1] + 700_000, ticks[seen][0], [0.0] * 6, [0.0] * 6, [0.0] * 6,
+                     0, 0, 0)
+    plant.close()
+    age = loop_report(tmp_path, _case())["robot_state_age_ms"]
+    assert age["p50"] == pytest.approx(0.7)
+    assert age["mean_in_tick"] == pytest.approx((20 * 0.7 + 10 * 2.0) / 30)
