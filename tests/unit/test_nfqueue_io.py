@@ -404,6 +404,30 @@ def test_the_wake_up_advance_follows_lateness_within_its_cap(rig):
     assert r.io.wake_advance_ns == 123
 
 
+def test_with_spin_no_verdict_leaves_before_it_is_due(rig):
+    """Woken 300 us ahead of each verdict: with spin_ns each waits for its time (lateness
+    never negative); without, the same wake-ups send them early."""
+    import time
+
+    def early_share(spin_ns: int) -> float:
+        r = rig()
+        r.io.add_queue(1, Channel(Impairment(delay_s=0.003)).offer)
+        r.io.adaptive = False
+        r.io.wake_advance_ns = 300_000
+        r.io.spin_ns = spin_ns
+        r.io.real_minus_mono_ns = time.time_ns() - time.monotonic_ns()
+        for i in range(20):
+            r.send(stamped(1, i, time.time_ns()))
+            r.io.run([], time.monotonic_ns() + 4_000_000)
+        hist = r.io.stats()["lateness_hist"]
+        assert sum(hist) == 20
+        assert len(r.verdicts()[1]) == 20
+        return sum(hist[:50]) / 20  # bins below 50: released before due
+
+    assert early_share(400_000) == 0.0
+    assert early_share(0) >= 0.5
+
+
 # --------------------------------------------------------------------------- building
 
 

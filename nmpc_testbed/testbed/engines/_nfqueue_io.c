@@ -55,6 +55,9 @@
  * and never beyond the cap (a stalled machine must not make releases early forever). */
 #define ADVANCE_STEP_NS 500
 #define ADVANCE_CAP_NS 200000
+/* Spinning, the advance goes up this many steps for one down: it follows the
+ * 1 - 1 / (SPIN_UP_STEPS + 1) quantile of the lateness. */
+#define SPIN_UP_STEPS 9
 /* How late verdicts go out (sent - due), in bins of 10 us from -500 us; the first and
  * the last bin also hold everything beyond. */
 #define LATENESS_BIN_NS 10000
@@ -98,6 +101,10 @@ typedef struct {
     struct iovec iov[RECV_VLEN];
     long long lead_ns, quantum_ns, poll_ns, late_ns, real_minus_mono_ns;
     long long wake_advance_ns, not_before, last_read;
+    /* > 0: a verdict due within this of a wake-up is sent on the nanosecond, by spinning
+     * (not while the quantum batches); the wake-up's advance then follows the p90 of
+     * its lateness and stays within this. */
+    long long spin_ns;
     /* The mean gap between packets (any queue; each new gap weighs 1/16): the quantum
      * batches releases only while packets come closer together than it. */
     int64_t last_any_arrival, gap_ewma_ns;
@@ -738,7 +745,14 @@ static PyObject *Io_run(Io *s, PyObject *args) {
         int64_t quantum = s->gap_ewma_ns < s->quantum_ns ? s->quantum_ns : 0;
         int64_t ahead = s->lead_ns + (quantum / 2 > advance ? quantum / 2 : advance);
         if (s->n && s->heap[0].release <= now + ahead) {
-            if (release(s, now + ahead) < 0) break;
+            int64_t limit = now + ahead;
+            if (s->spin_ns > 0 && !quantum) {
+                const int64_t due = s->heap[0].release - s->lead_ns;
+                while (now < due && due - now <= s->spin_ns)
+                    now = mono_ns();
+                limit = now + s->lead_ns;
+            }
+            if (release(s, limit) < 0) break;
             s->not_before = now + quantum;
         }
         int lazy = s->lazy && s->n;
@@ -773,9 +787,11 @@ static PyObject *Io_run(Io *s, PyObject *args) {
         if (r == 0 && wait > 0 && s->adaptive) {
             /* Follow the median lateness of timed wake-ups: that much earlier, next time. */
             int64_t late = mono_ns() - (now + wait);
-            if (late > s->wake_advance_ns) s->wake_advance_ns += ADVANCE_STEP_NS;
+            /* spinning, up SPIN_UP_STEPS for one down: most wake-ups come early */
+            if (late > s->wake_advance_ns) s->wake_advance_ns += ADVANCE_STEP_NS * (s->spin_ns > 0 ? SPIN_UP_STEPS : 1);
             else if (s->wake_advance_ns >= ADVANCE_STEP_NS) s->wake_advance_ns -= ADVANCE_STEP_NS;
             if (s->wake_advance_ns > ADVANCE_CAP_NS) s->wake_advance_ns = ADVANCE_CAP_NS;
+            if (s->spin_ns > 0 && s->wake_advance_ns > s->spin_ns) s->wake_advance_ns = s->spin_ns;
         }
         if (r == 0) continue;
         if (pfd[0].fd >= 0 && pfd[0].revents) {
@@ -823,6 +839,7 @@ static PyMemberDef Io_members[] = {
     {"late_ns", T_LONGLONG, offsetof(Io, late_ns), 0, NULL},
     {"real_minus_mono_ns", T_LONGLONG, offsetof(Io, real_minus_mono_ns), 0, NULL},
     {"wake_advance_ns", T_LONGLONG, offsetof(Io, wake_advance_ns), 0, NULL},
+    {"spin_ns", T_LONGLONG, offsetof(Io, spin_ns), 0, NULL},
     {"lazy", T_BOOL, offsetof(Io, lazy), 0, NULL},
     {"adaptive", T_BOOL, offsetof(Io, adaptive), 0, NULL},
     {"fd", T_INT, offsetof(Io, fd), READONLY, NULL},

@@ -36,14 +36,19 @@ tests feed both the same datagrams and compare every verdict.
 - Attributes: ``lazy`` (read the socket only with the wake-ups releases need, every
   ``poll_ns`` at the latest: safe while no packet can be due sooner than a few polls),
   ``real_minus_mono_ns`` (to turn the kernel's CLOCK_REALTIME stamps into
-  CLOCK_MONOTONIC), ``adaptive`` and ``wake_advance_ns`` (below), ``lead_ns``,
-  ``quantum_ns``, ``poll_ns``, ``late_ns``.
+  CLOCK_MONOTONIC), ``adaptive``, ``wake_advance_ns`` and ``spin_ns`` (below),
+  ``lead_ns``, ``quantum_ns``, ``poll_ns``, ``late_ns``.
 
 How the loop sleeps (the delay error users see comes from here):
 - a verdict is due ``lead_ns`` before its release time (the verdict-to-wire time);
 - it wakes ``wake_advance_ns`` before the first verdict is due; with ``adaptive`` on,
   that advance follows the median lateness of its timed wake-ups (in 0.5 us steps, at
   most 200 us), so a machine that wakes late is met early by as much;
+- with ``spin_ns`` > 0 (and the quantum not batching), a verdict due within ``spin_ns``
+  of a wake-up is sent when it is due, to the clock's resolution, by spinning till then,
+  and the advance follows the p90 of the lateness instead (nine steps up for one down,
+  at most ``spin_ns``): a wake-up is then early nine times in ten, and the spin takes
+  up what a sleep cannot do exactly;
 - while packets come closer together than ``quantum_ns`` (their mean gap, each new gap
   weighing 1/16), a wake-up sends every verdict due within max(quantum / 2, advance),
   and the next one comes no sooner than ``quantum_ns`` later: at high rates the
@@ -77,6 +82,9 @@ HEAD_BYTES = 128  # what offer gets of a packet with add_queue(..., with_head=Tr
 _NLMSG_LEN_TYPE = struct.Struct("=IH")
 ADVANCE_STEP_NS = 500
 ADVANCE_CAP_NS = 200_000
+# Spinning, the advance goes up this many steps for one down: it follows the
+# 1 - 1 / (SPIN_UP_STEPS + 1) quantile of the lateness (as in C).
+SPIN_UP_STEPS = 9
 # stats()["lateness_hist"]: how late verdicts went out (sent - due), in bins of 10 us
 # from -500 us; the first and the last bin also hold everything beyond.
 LATENESS_BIN_NS = 10_000
@@ -163,6 +171,7 @@ class PythonIo:
         self.lazy = False
         self.adaptive = True
         self.wake_advance_ns = 0
+        self.spin_ns = 0
         self.real_minus_mono_ns = 0
         self.offers: dict[int, Callable] = {}
         self.with_head: set[int] = set()
@@ -426,7 +435,13 @@ class PythonIo:
             quantum = self.quantum_ns if self.gap_ewma_ns < self.quantum_ns else 0
             ahead = self.lead_ns + max(quantum // 2, advance)
             if heap and heap[0][0] <= now + ahead:
-                self.release(now + ahead)
+                limit = now + ahead
+                if self.spin_ns > 0 and not quantum:
+                    due = heap[0][0] - self.lead_ns
+                    while now < due and due - now <= self.spin_ns:
+                        now = mono()
+                    limit = now + self.lead_ns
+                self.release(limit)
                 self.not_before = now + quantum
             lazy = self.lazy and heap
             if (lazy and now >= self.last_read + self.poll_ns // 2) or self.more:
@@ -453,10 +468,12 @@ class PythonIo:
                 if wait > 0 and self.adaptive:
                     late = mono() - (now + wait)
                     if late > self.wake_advance_ns:
-                        self.wake_advance_ns = min(self.wake_advance_ns + ADVANCE_STEP_NS,
-                                                   ADVANCE_CAP_NS)
+                        up = ADVANCE_STEP_NS * (SPIN_UP_STEPS if self.spin_ns > 0 else 1)
+                        self.wake_advance_ns = min(self.wake_advance_ns + up, ADVANCE_CAP_NS)
                     elif self.wake_advance_ns >= ADVANCE_STEP_NS:
                         self.wake_advance_ns -= ADVANCE_STEP_NS
+                    if self.spin_ns > 0:
+                        self.wake_advance_ns = min(self.wake_advance_ns, self.spin_ns)
                 continue
             out = []
             for r in ready:

@@ -126,6 +126,10 @@ RELEASE_LEAD_US = 20.0
 # One wake-up releases what is due within +-half of this, and the next wake-up comes no
 # sooner: it bounds wake-ups (and CPU) at high packet rates.
 RELEASE_QUANTUM_US = 200.0
+# A verdict due within this of a wake-up is sent when due by spinning (nfqueue_io's
+# spin_ns): a sleep in this VM wakes 5-80 us late, which a measured delay distribution
+# only a few hundred us wide would show. 0: sleep only.
+RELEASE_SPIN_US = 150.0
 # The consumer's I/O: "auto" is the C fast path when built (setup.py), else the
 # Python one; "python" forces the fallback, "c" refuses to start without the fast path.
 IO_PATHS = ("auto", "c", "python")
@@ -324,12 +328,14 @@ class UserspaceEngine:
 
     def __init__(self, start_timeout_s: float = 10.0, release_lead_us: float = RELEASE_LEAD_US,
                  release_quantum_us: float = RELEASE_QUANTUM_US,
-                 realtime_priority: int | None = REALTIME_PRIORITY, io: str = "auto") -> None:
+                 realtime_priority: int | None = REALTIME_PRIORITY, io: str = "auto",
+                 release_spin_us: float = RELEASE_SPIN_US) -> None:
         if io not in IO_PATHS:
             raise ValueError(f"io = {io!r} (allowed: {', '.join(IO_PATHS)})")
         self.start_timeout_s = start_timeout_s
         self.release_lead_us = release_lead_us
         self.release_quantum_us = release_quantum_us
+        self.release_spin_us = release_spin_us
         self.realtime_priority = realtime_priority
         self.io = io
 
@@ -382,6 +388,7 @@ class UserspaceEngine:
                 "paths": {"forward": forward.path, "backward": backward.path},
                 "release_lead_us": self.release_lead_us,
                 "release_quantum_us": self.release_quantum_us,
+                "release_spin_us": self.release_spin_us,
                 "realtime_priority": self.realtime_priority, "io": self.io}
 
     def plan(self, ports: Ports, forward: Impairment, backward: Impairment,
@@ -616,7 +623,8 @@ class Consumer:
     comes from); what is left here: the Channels (every packet's fate), duplicates and
     corruption, live changes, the control socket and housekeeping. Also:
     - timer slack cut to 1 ns, SCHED_FIFO when allowed (wake-ups then preempt ordinary
-      processes; a spin would cost a core at 10k pps);
+      processes); the last stretch before a verdict is spun (``RELEASE_SPIN_US``) only
+      while the quantum does not batch: at 10k pps a spin per packet would cost a core;
     - the cyclic GC is off (frozen at start), collecting only young objects at
       housekeeping; the C path makes no Python objects per packet besides what
       ``Channel.offer`` makes and frees.
@@ -665,6 +673,7 @@ class Consumer:
         self.cpu_start = time.process_time()
         self.lead_ns = int(config.get("release_lead_us", 0) * 1000)
         self.quantum_ns = int(config.get("release_quantum_us", 0) * 1000)
+        self.spin_ns = int(config.get("release_spin_us", 0) * 1000)
         self.realtime_priority = config.get("realtime_priority")
         self.io_wanted = config.get("io", "auto")
         self.io: Any = None
@@ -710,6 +719,7 @@ class Consumer:
             fd, self._special, self._inject, prefer=self.io_wanted, lead_ns=self.lead_ns,
             quantum_ns=self.quantum_ns, poll_ns=self.POLL_MAX_NS, late_ns=LATE_NS)
         self.io.real_minus_mono_ns = time.time_ns() - time.monotonic_ns()
+        self.io.spin_ns = self.spin_ns
         for queue, d in self.directions.items():
             self.io.add_queue(queue, d.offer, with_head=True)
         self._start_traces()
