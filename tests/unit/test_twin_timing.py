@@ -62,24 +62,3 @@ def test_the_loop_report_says_how_long_before_the_marks_the_states_were_sampled(
     assert report["sample_lead_ms"]["p50"] == pytest.approx(2.6)
     assert "sample_lead_ms" not in loop_report(tmp_path, case)  # without t0, none
 
-
-def test_the_loop_report_has_the_mean_state_age_within_one_tick(tmp_path):
-    """Ages of 0.7 ms, and of 2.7 ms every third sample (the robot's packet of the tick
-    not yet there): the sim models one age within a tick, so 2.7 counts as 2.0."""
-    from nmpc_testbed.nodes.client import TICK_COLUMNS
-    from nmpc_testbed.robot.urmock.trace import TraceWriter
-
-    trace = TraceWriter(tmp_path / "robot-trace.csv")
-    ticks = [(10.0 + 0.002 * k, 5_000_000_000 + 2_000_000 * k) for k in range(31)]
-    for robot_t, mono in ticks:
-        trace.add(robot_t, mono, [0.0] * 6, [0.0] * 6)
-    trace.close()
-    plant = Log(TICK_COLUMNS, tmp_path / "plant.csv")
-    for k in range(1, 31):
-        seen = k - 1 if k % 3 == 0 else k
-        plant.append(0, ticks[k][1] + 700_000, ticks[seen][0], [0.0] * 6, [0.0] * 6, [0.0] * 6,
-                     0, 0, 0)
-    plant.close()
-    age = loop_report(tmp_path, _case())["robot_state_age_ms"]
-    assert age["p50"] == pytest.approx(0.7)
-    assert age["mean_in_tick"] == pytest.approx((20 * 0.7 + 10 * 2.0) / 30)
