@@ -31,7 +31,7 @@ from typing import Any
 
 import numpy as np
 
-from nmpc_testbed.config.profiles import impairment_to_table
+from nmpc_testbed.config.profiles import Impairment, impairment_to_table
 from nmpc_testbed.core.errors import RunError
 from nmpc_testbed.core.stopflag import StopFlag
 from nmpc_testbed.experiments.bed import REHEARSE_MS, Bed, BedHost, BedHosts, LabOptions, LocalBed
@@ -575,9 +575,7 @@ def loop_report(logs: Path | RunLogs, case: Case, t0_ns: int | None = None) -> d
     return out
 
 
-
-
-def _constant_delay_s(imp) -> float | None:
+def _constant_delay_s(imp: Impairment) -> float | None:
     """The direction's delay if it is one constant (what a twin's transit is taken from),
     else None."""
     if imp.delay_source is not None or imp.jitter_s > 0:
@@ -592,9 +590,10 @@ def twin_timing(folder: Path, case: Case) -> dict[str, Any]:
     median), and medians of the rest: the sample lead (within one state period),
     and per direction the transit beyond the configured delay: backward, the states'
     age on arrival at the controller; forward, the rest of the loop's overhead (the
-    controller's time to answer, the stacks, the plant's apply). A direction whose delay
-    is not one constant gets no transit (its median says nothing of the hosts). Keys
-    the run did not measure are left out (the sim's defaults)."""
+    controller's time to answer, the stacks, the plant's apply). Unless both directions'
+    delays are constants (as the profile starts) there is no transit: a median of random
+    delays says nothing of the hosts. Keys the run did not measure are left out (the
+    sim's defaults)."""
     try:
         loop = json.loads((folder / "metrics.json").read_text()).get("extra", {}).get("loop", {})
     except (OSError, ValueError):
@@ -614,9 +613,8 @@ def twin_timing(folder: Path, case: Case) -> dict[str, Any]:
     if (lead := p50_s("sample_lead_ms")) is not None:
         out["sample_lead_s"] = min(max(lead, 0.0), period_s * (1 - 1e-9))
     back, overhead = p50_s("backward_delay_ms"), p50_s("overhead_ms")
-    fwd_delay = _constant_delay_s(case.profile.forward)
-    back_delay = _constant_delay_s(case.profile.backward)
-    if back is not None and overhead is not None and fwd_delay is not None and back_delay is not None:
-        b = max(back - back_delay, 0.0)
+    delays = (_constant_delay_s(case.profile.forward), _constant_delay_s(case.profile.backward))
+    if back is not None and overhead is not None and None not in delays:
+        b = max(back - delays[1], 0.0)  # overhead has both configured delays taken off
         out["transit_s"] = (max(overhead - b, 0.0), b)
     return out

@@ -154,8 +154,8 @@ def simulate(reference: Reference, profile: Profile, settings: LoopSettings, *,
     """Run the loop. ``skip_idle_ticks=False`` steps every tick one by one (the slow,
     obvious way; the tests check that skipping gives the same trace).
 
-    What the lab's hosts add, for a lab run's twin (``labrun.twin_timing``; all 0 by
-    default: the loop as the model alone makes it):
+    What the lab's hosts add, for a lab run's twin (``labrun.twin_timing``; by default
+    half a tick of state age and nothing else: the loop as the model alone makes it):
     - ``robot_state_age_s``: how old the state the plant samples is, 0 to one robot tick;
     - ``sample_lead_s``: the plant samples this long before each state-period mark of the
       motion's time (0 to one state period; the lab's plant node: one to two ticks);
