@@ -19,7 +19,7 @@ and 100/100 ms + 5 % each way. Each runs ``LAB_RUNS`` times in the lab with seed
 its sim twin has the same seed (so, on the userspace engine, the same loop packets lost:
 ``nmpc_testbed.network.pairing``) and replays the lab run's own timing
 (``labrun.twin_timing``: its robot state age, how long before each mark the plant sampled,
-and the hosts' transit each way, all medians the run measured). The goal is on the ratio
+and the hosts' transit each way, as the run measured them). The goal is on the ratio
 of the mean lab RSS to the mean of its twins; printed beside each pair: its ratio, and how
 many loop packets met the same fate in both (lost or not).
 

@@ -785,7 +785,8 @@ static PyObject *Io_run(Io *s, PyObject *args) {
             break;
         }
         if (r == 0 && wait > 0 && s->adaptive) {
-            /* Follow the median lateness of timed wake-ups: that much earlier, next time. */
+            /* Follow the median lateness of timed wake-ups (spinning, its p90): that much
+             * earlier, next time. */
             int64_t late = mono_ns() - (now + wait);
             /* spinning, up SPIN_UP_STEPS for one down: most wake-ups come early */
             if (late > s->wake_advance_ns) s->wake_advance_ns += ADVANCE_STEP_NS * (s->spin_ns > 0 ? SPIN_UP_STEPS : 1);
