@@ -369,8 +369,7 @@ def main() -> list[Goal]:
     print(f"load average at start: {load[0]:.2f} {load[1]:.2f} {load[2]:.2f} (2 cores)")
     rate, gap_us = host_interruptions()
     print(f"this host took a busy thread away {rate:.0f} times a second (median {gap_us:.1f} us; "
-          f"gaps over 5 us in a 1 s busy loop): a 16 us step meets one with a chance of "
-          f"{rate * 16e-6:.1%}")
+          f"gaps over 5 us in a 1 s busy loop)")
     print(f"dt = {DT_S * 1e3:g} ms, N = {HORIZON}")
     default = Mpc.build(JointModel(), DT_S, horizon=HORIZON, solver="daqp")
     osqp = Mpc.build(JointModel(), DT_S, horizon=HORIZON, solver="osqp")
@@ -382,6 +381,9 @@ def main() -> list[Goal]:
         o_wall, o_cpu, o_results, raw = time_osqp(osqp, states)
         w = Workload(name, states, loops, wall, cpu, floor, results, o_wall, o_cpu, o_results, raw)
         numbers[name] = report(w, default, osqp._backend.max_iter)
+        step_s = float(np.median(wall))
+        print(f"a step of the median {step_s * 1e6:.1f} us meets one of the host's gaps with a "
+              f"chance of about {rate * step_s:.1%}")
     for name, key in (("paper's mix", "paper"), ("saturating", "saturating")):
         v = numbers[name]
         goals += [

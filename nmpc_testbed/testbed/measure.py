@@ -1193,8 +1193,9 @@ def required_count(rate_pps: float, count: int | None, duration_s: float | None)
 __all__ = [
     "CLOCK_NOTE", "PROBE_PORTS", "Achieved", "BridgeTransit", "CdfPanel", "Comparison",
     "DelayStats", "ProbeRecord", "achieved", "check_probing", "format_achieved",
-    "forward_filled", "json_safe", "ks_two_sample", "netem_model", "panels_of", "plot_cdfs", "plot_report", "probe_record", "record_paths",
-    "replay_profile", "trace_csv", "write_record",
+    "forward_filled", "json_safe", "ks_two_sample", "netem_model", "panels_of", "plot_cdfs",
+    "plot_report", "probe_record", "record_paths", "replay_profile", "trace_csv",
+    "write_record",
     "DirectionReport", "Endpoint", "LossVerdict", "MeasureReport", "MeasureSetup", "Pacing",
     "ProbeStats", "bridge_transit", "compare", "format_report", "loss_verdict", "measure",
     "count_inversions", "probe_stats", "required_count", "run_probes", "setup_for_testbed",

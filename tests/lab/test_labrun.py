@@ -136,8 +136,10 @@ def test_a_cases_background_traffic_runs_with_it_on_a_testbed_found_up(testbed_n
     # cannot always send 15 Mbit/s each way, and below the cap nothing queues.
     shipped = (PROJECT / "nmpc_testbed/data/profiles/traffic-both-sides.toml").read_text()
     slow = tmp_path / "traffic-slow.toml"
-    slow.write_text(shipped.replace("rate_mbit = 10", "rate_mbit = 2")
-                    .replace("rate_mbit = 15", "rate_mbit = 3"))
+    slowed = shipped.replace("rate_mbit = 10", "rate_mbit = 2").replace("rate_mbit = 15",
+                                                                        "rate_mbit = 3")
+    assert slowed.count("rate_mbit = 2") == 2 and slowed.count("rate_mbit = 3") == 2, shipped
+    slow.write_text(slowed)
     up = nmpc("up", "--name", testbed_name, "--profile", "none", "--engine", any_engine)
     assert up.returncode == 0, up.stderr
     out = tmp_path / "run"

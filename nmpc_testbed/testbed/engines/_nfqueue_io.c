@@ -789,10 +789,12 @@ static PyObject *Io_run(Io *s, PyObject *args) {
              * earlier, next time. */
             int64_t late = mono_ns() - (now + wait);
             /* spinning, up SPIN_UP_STEPS for one down: most wake-ups come early */
-            if (late > s->wake_advance_ns) s->wake_advance_ns += ADVANCE_STEP_NS * (s->spin_ns > 0 ? SPIN_UP_STEPS : 1);
+            if (late > s->wake_advance_ns)
+                s->wake_advance_ns += ADVANCE_STEP_NS * (s->spin_ns > 0 ? SPIN_UP_STEPS : 1);
             else if (s->wake_advance_ns >= ADVANCE_STEP_NS) s->wake_advance_ns -= ADVANCE_STEP_NS;
-            if (s->wake_advance_ns > ADVANCE_CAP_NS) s->wake_advance_ns = ADVANCE_CAP_NS;
-            if (s->spin_ns > 0 && s->wake_advance_ns > s->spin_ns) s->wake_advance_ns = s->spin_ns;
+            const long long cap =
+                s->spin_ns > 0 && s->spin_ns < ADVANCE_CAP_NS ? s->spin_ns : ADVANCE_CAP_NS;
+            if (s->wake_advance_ns > cap) s->wake_advance_ns = cap;
         }
         if (r == 0) continue;
         if (pfd[0].fd >= 0 && pfd[0].revents) {
